@@ -107,7 +107,7 @@ def run_inprocess(s: Scenario, *, record: bool = True,
             progress(k, world.n_ticks)
     rec = world.recorder
     assert rec is not None or not record
-    metrics = compute_metrics(rec, f.ids, f.leaders, f.layer, f.root) if rec is not None else {}
+    metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m) if rec is not None else {}
     return RunResult(s, f, rec, metrics, "inproc", world.obstacles.to_dicts())  # type: ignore[arg-type]
 
 
@@ -169,7 +169,7 @@ def _run_faulted(s: Scenario, f: Formation, fc: Any, *, record: bool,
         if progress is not None and k % 500 == 0:
             progress(k, world.n_ticks)
     rec = world.recorder
-    metrics = compute_metrics(rec, f.ids, f.leaders, f.layer, f.root) if rec is not None else {}
+    metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m) if rec is not None else {}
     tot = bus.totals()
     fol_ticks = max(1, int(follower.sum()) * world.n_ticks)
     extra: dict[str, Any] = {

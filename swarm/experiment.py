@@ -45,7 +45,8 @@ RESULT_METRICS = [
     "min_interagent_distance_convergence_m", "final_max_deviation_m", "lost_messages",
     "stale_fraction",
 ]
-MAX_LAYERS = 12
+# per-UAV metrics whose peak over each layer is a results.csv column (layer_column)
+LAYER_METRICS = ("max_deviation_m", "max_deviation_clear_m")
 
 
 @dataclass
@@ -164,13 +165,30 @@ def summarize(spec: dict[str, Any], doc: dict[str, Any]) -> dict[str, Any]:
     row.update(spec["params"])
     for k in RESULT_METRICS:
         row[k] = doc.get(k)
-    layers: dict[int, list[float]] = {}
-    for u in doc["uav"].values():
-        if u["layer"] > 0 and u.get("max_deviation_m") is not None:
-            layers.setdefault(u["layer"], []).append(u["max_deviation_m"])
-    for layer, vals in sorted(layers.items()):
-        row[f"max_deviation_layer{layer}_m"] = max(vals)
+    for metric in LAYER_METRICS:  # the peak over each layer's UAVs
+        layers: dict[int, list[float]] = {}
+        for u in doc["uav"].values():
+            if u["layer"] > 0 and u.get(metric) is not None:
+                layers.setdefault(u["layer"], []).append(u[metric])
+        for layer, vals in sorted(layers.items()):
+            row[layer_column(metric, layer)] = max(vals)
     return row
+
+
+def layer_column(metric: str, layer: int) -> str:
+    """The results.csv column of a per-UAV metric's peak over one layer:
+    ``max_deviation_m`` -> ``max_deviation_layer3_m``."""
+    return f"{metric[:-2]}_layer{layer}_m"
+
+
+def layer_columns(row: dict[str, Any], metric: str) -> dict[int, str]:
+    """Layer -> column of ``metric`` present in a results row."""
+    stem = metric[:-2] + "_layer"
+    out = {}
+    for c in row:
+        if c.startswith(stem) and c.endswith("_m") and c[len(stem):-2].isdecimal():
+            out[int(c[len(stem):-2])] = c
+    return dict(sorted(out.items()))
 
 
 def execute(spec: dict[str, Any]) -> dict[str, Any]:
@@ -268,8 +286,12 @@ def run_experiment(exp: Experiment, out: Path, jobs: int = 2, progress: bool = T
 
 
 def write_results(path: Path, rows: list[dict[str, Any]], grid_keys: list[str]) -> Path:
-    layer_cols = sorted({k for r in rows for k in r if k.startswith("max_deviation_layer")},
-                        key=lambda k: int(k[len("max_deviation_layer"):-2]))
+    layer_cols: list[str] = []
+    for m in LAYER_METRICS:
+        found: dict[int, str] = {}
+        for r in rows:
+            found.update(layer_columns(r, m))
+        layer_cols += [found[L] for L in sorted(found)]
     cols = ["run_id", "scenario", "seed", "engine", *grid_keys, *RESULT_METRICS, *layer_cols]
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="") as fh:

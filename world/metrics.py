@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from swarm.formation import Formation
 from swarm.geometry import Array
 from swarm.messages import Mode
 
@@ -173,9 +174,10 @@ def _sweep(xs: Array, ys: Array) -> tuple[float, int]:
     return best, best_k
 
 
-def compute_metrics(rec: Recorder, ids: tuple[int, ...], leaders: tuple[tuple[int, ...], ...],
-                    layer: np.ndarray, root: int) -> dict[str, Any]:
-    """The metrics of ``metrics.json`` (everything but run identity) from a recording."""
+def compute_metrics(rec: Recorder, f: Formation, *, d_safe_m: float = math.inf) -> dict[str, Any]:
+    """The metrics of ``metrics.json`` (everything but run identity) from a recording of
+    formation ``f``; ``d_safe_m`` is the avoidance safety distance (``below_d_safe_s``)."""
+    ids, leaders, layer, root = f.ids, f.leaders, f.layer, f.root
     dev = rec.deviation
     t = rec.t
     conv = convergence_time(dev, t, rec.mode)
@@ -211,25 +213,6 @@ def compute_metrics(rec: Recorder, ids: tuple[int, ...], leaders: tuple[tuple[in
     peak = dev[any_avoid].max(axis=0) if any_avoid.any() else None
     final = dev[-1] if len(t) else None
     avoided, maintained = avoid.any(axis=0), maint.any(axis=0)
-    none = [None] * rec.n
-    cols = zip(ids, _nums(max_dev), _nums(mean_dev), _nums(final) if final is not None else none,
-               _nums(peak) if peak is not None else none, _nums(max_trk), _nums(clear),
-               avoided.tolist(), maintained.tolist(), strict=True)
-    uav: dict[str, Any] = {}
-    for i, (uid, mx, mean, fin, pk, trk_mx, cl, av, mt) in enumerate(cols):
-        uav[str(uid)] = {
-            "leaders": list(leaders[i]),
-            "layer": int(layer[i]),
-            "max_deviation_m": mx,
-            "mean_deviation_m": mean,
-            "final_deviation_m": fin,
-            "peak_deviation_in_avoidance_m": pk,
-            "max_tracking_error_m": trk_mx,
-            "min_clearance_m": cl,
-            "avoidance_intervals": intervals(avoid[:, i], t, rec.dt_s) if av else [],
-            "maintenance_intervals": intervals(maint[:, i], t, rec.dt_s) if mt else [],
-        }
-    fdev = dev[:, fol] if rec.n > 1 else np.zeros((len(t), 0))
     # formation-holding phases: after settling, while no UAV avoids or maintains; what
     # delay, loss and noise do to the formation, without the deliberate avoidance offsets
     busy = any_avoid | maint.any(axis=1) | (np.abs(rec.a_m) > HOLD_A_EPS_M).any(axis=1)
@@ -239,6 +222,30 @@ def compute_metrics(rec: Recorder, ids: tuple[int, ...], leaders: tuple[tuple[in
         k = np.arange(len(t))
         busy = (c[k + 1] - c[np.maximum(k + 1 - margin - 1, 0)]) > 0
     holding = (t >= settle + HOLD_MARGIN_S - 1e-9) & ~busy
+    hold_max = dev[holding].max(axis=0) if holding.any() else nan
+    # time spent closer to an obstacle than the avoidance safety distance (Eq 18's d_safe)
+    below = np.count_nonzero(rec.clearance < d_safe_m, axis=0) * rec.dt_s
+    none = [None] * rec.n
+    cols = zip(ids, _nums(max_dev), _nums(mean_dev), _nums(final) if final is not None else none,
+               _nums(peak) if peak is not None else none, _nums(max_trk), _nums(clear),
+               _nums(hold_max), _nums(below), avoided.tolist(), maintained.tolist(), strict=True)
+    uav: dict[str, Any] = {}
+    for i, (uid, mx, mean, fin, pk, trk_mx, cl, hold, bl, av, mt) in enumerate(cols):
+        uav[str(uid)] = {
+            "leaders": list(leaders[i]),
+            "layer": int(layer[i]),
+            "max_deviation_m": mx,
+            "mean_deviation_m": mean,
+            "final_deviation_m": fin,
+            "peak_deviation_in_avoidance_m": pk,
+            "max_tracking_error_m": trk_mx,
+            "min_clearance_m": cl,
+            "below_d_safe_s": bl,
+            "max_deviation_clear_m": hold,
+            "avoidance_intervals": intervals(avoid[:, i], t, rec.dt_s) if av else [],
+            "maintenance_intervals": intervals(maint[:, i], t, rec.dt_s) if mt else [],
+        }
+    fdev = dev[:, fol] if rec.n > 1 else np.zeros((len(t), 0))
     hdev = fdev[holding] if fdev.size else fdev
     age_f = rec.age[:, fol] if rec.n > 1 else np.zeros((len(t), 0))
     return {

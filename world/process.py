@@ -503,7 +503,7 @@ class WorldNode:
         assert rec is not None
         rec.trim()
         f = self.f
-        metrics = compute_metrics(rec, f.ids, f.leaders, f.layer, f.root)
+        metrics = compute_metrics(rec, f, d_safe_m=self.s.avoidance.d_safe_m)
         extra: dict[str, Any] = {"lost": list(self.lost_log),
                                  "rejected_messages": dict(self.rejected),
                                  "runtime": self.runtime_stats(wall_s)}
