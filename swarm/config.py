@@ -2,7 +2,7 @@
 
 Unknown keys, wrong types, negative gains or limits and non-finite numbers
 raise :class:`ConfigError` naming the file and the dotted key. Defaults are
-those of spec/ALGORITHM.md (sections 6-7), which are choices, hence config.
+those of docs/ALGORITHM.md (§6-8, every one listed in §12), which are choices, hence config.
 """
 
 from __future__ import annotations
@@ -235,7 +235,7 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>", base_dir: s
     s.source = source
     s.base_dir = base_dir
     if "avoidance" not in data or "v_shift_mps" not in data.get("avoidance", {}):
-        s.avoidance.v_shift_mps = 0.8 * s.control.vy_max_mps  # spec section 7 default
+        s.avoidance.v_shift_mps = 0.8 * s.control.vy_max_mps  # docs/ALGORITHM.md §7 default
     _validate(s)
     return s
 
@@ -292,12 +292,42 @@ def load_scenario_data(ref: str) -> tuple[dict[str, Any], str, str]:
 
 
 def load_scenario(ref: str, overrides: list[str] | None = None, seed: int | None = None) -> Scenario:
+    """A built-in scenario or a scenario file, with ``--set`` overrides and ``--seed``,
+    validated with its formation. An invalid value that an override set is blamed on
+    that override (``--set control.kp``, ``--seed``), not on the file."""
     data, source, base = load_scenario_data(ref)
-    ov = [parse_override(o) for o in overrides or []]
+    ov = [(f"--set {k}", k, v) for k, v in (parse_override(o) for o in overrides or [])]
     if seed is not None:
-        ov.append(("seed", seed))
-    if ov:
-        data = apply_overrides(data, ov)
-    s = scenario_from_dict(data, source, base)
-    s.load_formation()  # validates the formation too
-    return s
+        ov.append(("--seed", "seed", seed))
+    return scenario_with_overrides(data, source, base, ov)
+
+
+def scenario_with_overrides(data: dict[str, Any], source: str, base: str,
+                            overrides: list[tuple[str, str, Any]]) -> Scenario:
+    """:func:`scenario_from_dict` of ``data`` with ``(origin, dotted key, value)`` overrides
+    applied, and its formation validated. A :class:`ConfigError` names the override's
+    ``origin`` when the offending key is one an override set, or when the table alone is
+    valid and only the overrides together make it invalid."""
+
+    def build(d: dict[str, Any]) -> Scenario:
+        s = scenario_from_dict(d, source, base)
+        s.load_formation()  # validates the formation too
+        return s
+
+    if not overrides:
+        return build(data)
+    try:
+        merged = apply_overrides(data, [(k, v) for _, k, v in overrides])
+        return build(merged)
+    except ConfigError as e:
+        if e.source != source:  # the formation file, or an override that is not a table
+            raise
+        for origin, key, _ in overrides:
+            if e.key == key or e.key.startswith((key + ".", key + "[")) or key.startswith(e.key + "."):
+                raise ConfigError(origin, "", e.message) from None
+        try:
+            build(data)
+        except ConfigError:
+            raise e from None  # the file itself is invalid
+        given = ", ".join(o for o, _, _ in overrides)
+        raise ConfigError(source, e.key, f"{e.message} (after {given})") from None

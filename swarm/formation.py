@@ -1,7 +1,7 @@
 """Formations: slots, the leader hierarchy and each follower's virtual-leader offsets.
 
 Paper Section 3 (virtual leaders, Eq 10) and Figure 8 (two leaders); the
-slots of the built-in V and hexagon follow Tables 1-2 (spec section 5).
+slots of the built-in V and hexagon follow Tables 1-2 (docs/ALGORITHM.md §5).
 A formation file lists UAVs with a slot in the root leader's body frame
 (x forward, y left, metres) and the ids of their leaders; every offset a
 follower flies by is derived from the slots.
@@ -361,14 +361,32 @@ def load_formation(ref: str, base_dir: Path | None = None) -> Formation:
     return formation_from_dict(read_toml(path), source=str(path))
 
 
-def read_toml(path: Path) -> dict[str, Any]:
-    """Read a TOML file; a missing file or a syntax error is a ConfigError naming the file."""
+def read_text(path: Path, kind: str = "TOML") -> str:
+    """The UTF-8 text of a ``kind`` file. A missing or unreadable file, a directory or another
+    non-regular file (never opened: a FIFO would block) and text that is not UTF-8 are each a
+    :class:`ConfigError` naming the file (and the line of the first bad byte)."""
+    path = Path(path)
     try:
-        text = Path(path).read_text()
-    except FileNotFoundError:
-        raise ConfigError(str(path), "", "file not found") from None
+        if not path.exists():
+            raise ConfigError(str(path), "", "file not found")
+        if path.is_dir():
+            raise ConfigError(str(path), "", f"is a directory, expected a {kind} file")
+        if not path.is_file():
+            raise ConfigError(str(path), "", f"not a regular file, expected a {kind} file")
+        data = path.read_bytes()
     except OSError as e:
-        raise ConfigError(str(path), "", f"cannot read: {e.strerror}") from None
+        raise ConfigError(str(path), "", f"cannot read: {e.strerror or e}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data[: e.start].count(b"\n") + 1
+        raise ConfigError(str(path), "", f"not UTF-8 text (line {line}, byte 0x{data[e.start]:02x}): "
+                          f"a {kind} file is UTF-8") from None
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """Read a TOML file (:func:`read_text`); a syntax error is a :class:`ConfigError` too."""
+    text = read_text(path, "TOML")
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

@@ -1,4 +1,4 @@
-"""The paper's four scenarios (spec section 10) over several seeds, in-process."""
+"""The paper's four scenarios (docs/ALGORITHM.md §13) over several seeds, in-process."""
 
 import functools
 
@@ -8,7 +8,7 @@ from swarm.config import load_scenario
 from swarm.engine import run_inprocess, with_maintenance
 
 SEEDS = (1, 2, 3)
-# spec section 10: who avoids, and who enters maintenance
+# docs/ALGORITHM.md §13: who avoids, and who enters maintenance
 EXPECTED = {
     "v-straight": {"avoid": {3, 5}},
     "v-circle": {"avoid": {4}, "avoid_events": {4: 2}},

@@ -1,4 +1,4 @@
-"""What to measure (spec section 9; paper Figures 13-16), recorded per tick.
+"""What to measure (docs/ALGORITHM.md §10; paper Figures 13-16), recorded per tick.
 
 - formation deviation ``|p_i - s_i|`` against the nominal slot composed from
   the root leader's true state through the nominal offsets;
