@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError, SwarmError
+from . import __version__
+from .errors import ConfigError, Interrupted, SwarmError
 
 ENGINES = ("inproc", "lockstep", "realtime")
 
@@ -17,7 +19,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("run", help="run a scenario and write a run directory")
     p.add_argument("scenario", help="built-in scenario name or path to a scenario TOML")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
-    p.add_argument("--out", type=Path, default=None, help="run directory (default runs/<scenario>-<time>)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="run directory, new or empty (default runs/<scenario>-s<seed>-<time>-<pid>)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a scenario key (TOML value), repeatable")
     p.add_argument("--no-maintenance", action="store_true", help="disable formation maintenance mode")
@@ -25,7 +28,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-record", action="store_true", help="skip recording.rrd")
     p.add_argument("--rerun", nargs="?", const="spawn", default=None, choices=("spawn", "serve", "save"),
-                   help="start a Rerun monitor alongside (multi-process engines)")
+                   help="start a Rerun monitor alongside (lockstep and realtime engines)")
     p.add_argument("--timeout-s", type=float, default=60.0, help="start-up timeout (multi-process)")
     p.add_argument("--quiet", action="store_true", help="print only the run directory")
     p.set_defaults(func=cmd_run)
@@ -45,6 +48,7 @@ def _add_list(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="swarm", description="bearing-based UAV formation flight")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     _add_run(sub)
     _add_check(sub)
@@ -62,17 +66,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 def print_summary(doc: dict[str, Any], out: Path) -> None:
     conv = doc.get("convergence_time_s")
-    print(f"{doc['scenario']} [{doc['engine']}] seed {doc['seed']}: "
+    flags = "" if doc.get("maintenance", True) else ", maintenance off"
+    print(f"{doc['scenario']} [{doc['engine']}{flags}] seed {doc['seed']}: "
           f"converged {f'{conv:.2f} s' if conv is not None else 'never'}, "
           f"collisions {doc['collisions']}, min inter-UAV distance {doc['min_interagent_distance_m']:.2f} m")
+    d_safe = doc.get("d_safe_m")
     print(f"{'uav':>4} {'leaders':>8} {'layer':>5} {'max dev m':>9} {'final m':>8} {'clear m':>8} "
           f"{'avoid':>6} {'maint':>6}")
+    close: list[str] = []
     for uid, u in doc["uav"].items():
         def f(v: float | None) -> str:
             return f"{v:.2f}" if v is not None else "-"
+        below = u.get("below_d_safe_s") or 0.0
+        mark = " <" if below > 0 else ""
+        if below > 0:
+            close.append(f"UAV {uid} {below:.2f} s (closest {f(u['min_clearance_m'])} m)")
         print(f"{uid:>4} {','.join(map(str, u['leaders'])) or '-':>8} {u['layer']:>5} "
-              f"{f(u['max_deviation_m']):>9} {f(u['final_deviation_m']):>8} {f(u['min_clearance_m']):>8} "
-              f"{len(u['avoidance_intervals']):>6} {len(u['maintenance_intervals']):>6}")
+              f"{f(u['max_deviation_m']):>9} {f(u['final_deviation_m']):>8} {f(u['min_clearance_m']):>8}"
+              f"{mark:<2}{len(u['avoidance_intervals']):>4} {len(u['maintenance_intervals']):>6}")
+    if close:
+        lim = f" {d_safe:g} m" if d_safe is not None else ""
+        print(f"< closer to an obstacle than d_safe{lim}: " + "; ".join(close))
     if doc.get("lost"):
         print(f"lost: {doc['lost']}")
     rej = doc.get("rejected_messages") or {}
@@ -84,26 +98,30 @@ def print_summary(doc: dict[str, Any], out: Path) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from .config import load_scenario
     from .engine import run_inprocess, with_maintenance
-    from .rundir import default_run_dir, metrics_document, write_run_dir
+    from .rundir import check_out_dir, default_run_dir, metrics_document, write_run_dir
 
     s = load_scenario(args.scenario, args.overrides, seed=args.seed)
     if args.no_maintenance:
         s = with_maintenance(s, False)
-    out = args.out or default_run_dir(s.name)
-    if Path(out).exists():
-        raise ConfigError(str(out), "--out", "already exists: choose another run directory")
+    if args.rerun is not None and args.engine == "inproc":
+        raise ConfigError("--rerun", "", "needs --engine lockstep or realtime (the in-process engine "
+                          "finishes before a viewer is up; it saves recording.rrd: open it with "
+                          "`rerun <run dir>/recording.rrd`)")
+    out = Path(args.out) if args.out else default_run_dir(
+        s.name, s.seed, engine=args.engine, maintenance=s.avoidance.maintenance)
+    check_out_dir(out)  # before any work: a run that cannot be written is not started
     argv = ["swarm", *sys.argv[1:]] if sys.argv else []
     if args.engine == "inproc":
+        if not args.quiet:
+            print(f"swarm: {s.name} [inproc] seed {s.seed}: {s.duration_s:g} s simulated -> {out}",
+                  file=sys.stderr, flush=True)
         r = run_inprocess(s)
         writers = []
         if not args.no_record:
-            try:
-                from .recording import rrd_writer
-            except ModuleNotFoundError:
-                pass
-            else:
-                writers.append(rrd_writer())
-        write_run_dir(r, out, argv, figures=not args.no_figures, writers=writers)
+            from .recording import rrd_writer
+
+            writers.append(rrd_writer())
+        out = write_run_dir(r, out, argv, figures=not args.no_figures, writers=writers)
         doc = metrics_document(r)
     else:
         import logging
@@ -113,13 +131,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not args.quiet:  # the launcher says where the router is, for `swarm monitor`
             logging.basicConfig(level=logging.INFO, format="swarm: %(message)s", stream=sys.stderr)
 
-        doc = run_multiprocess(s, engine=args.engine, out=Path(out), argv=argv,
+        doc = run_multiprocess(s, engine=args.engine, out=out, argv=argv,
                                figures=not args.no_figures, record=not args.no_record,
                                rerun=args.rerun, timeout_s=args.timeout_s)
+        out = Path(doc.pop("run_dir"))
     if args.quiet:
         print(out)
     else:
-        print_summary(doc, Path(out))
+        print_summary(doc, out)
     return 0
 
 
@@ -154,18 +173,48 @@ def cmd_check(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
     else:
-        v, c = report["with_virtual_leaders"], report["classical_single_leader"]
-        print(f"formation {f.name} ({f.source}): {f.n} UAVs, {report['layers']} layers")
-        print(f"  with virtual leaders: {v['nodes']} nodes, {v['edges']} edges, rank(L) = {v['rank']} "
-              f"(IBR needs {v['ibr_rank']}): IBR {'yes' if v['ibr'] else 'no'}, "
-              f"bearing-localizable {'yes' if v['localizable'] else 'NO'} "
-              f"(min singular value of L_ff {v['lff_min_singular']:.3g})")
-        print(f"  classical bearings to real leaders only: rank(L) = {c['rank']} (IBR needs {c['ibr_rank']}): "
-              f"IBR {'yes' if c['ibr'] else 'no'}, localizable {'yes' if c['localizable'] else 'no'}")
+        for line in check_lines(report):
+            print(line)
     if not res.localizable:
         print(f"swarm: error: {f.source}: formation is not bearing-localizable", file=sys.stderr)
         return 1
     return 0
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def check_lines(report: dict[str, Any]) -> list[str]:
+    """The ``swarm check`` report as text: each finding, then what it means for the user."""
+    v, c = report["with_virtual_leaders"], report["classical_single_leader"]
+    yes = {True: "yes", False: "no"}
+    out = [f"formation {report['formation']} ({report['source']}): {_plural(report['uavs'], 'UAV')}, "
+           f"{_plural(report['layers'], 'layer')}",
+           f"  with virtual leaders: {v['nodes']} nodes, {v['edges']} edges, rank(L) = {v['rank']} "
+           f"(IBR needs {v['ibr_rank']}): IBR {yes[v['ibr']]}, bearing-localizable "
+           f"{'yes' if v['localizable'] else 'NO'} (smallest singular value of L_ff "
+           f"{v['lff_min_singular']:.3g})"]
+    if v["localizable"]:
+        out.append("    -> every follower's slot is fixed by its virtual leaders, so the whole formation "
+                   "follows from the single leader's position and heading: it can be flown.")
+    else:
+        out.append("    -> some follower's slot is not fixed by its constraints (L_ff is singular): "
+                   "the formation cannot be flown as written; give that follower another leader.")
+    if v["ibr"]:
+        out.append("    -> the bearing graph is infinitesimally rigid: its bearings fix the shape up to "
+                   "translation and scale.")
+    else:
+        out.append("    -> the bearing graph is not infinitesimally rigid; that is sufficient, not "
+                   "needed, for localizability, which is what flying needs (the line above).")
+    out.append(f"  classical bearings to real leaders only: rank(L) = {c['rank']} (IBR needs "
+               f"{c['ibr_rank']}): IBR {yes[c['ibr']]}, localizable {yes[c['localizable']]}")
+    if c["localizable"]:
+        out.append("    -> this formation would be fixed even without virtual leaders.")
+    else:
+        out.append("    -> with bearings to the real leaders alone the followers would not be fixed: "
+                   "this is what the virtual leaders (paper Section 3) add.")
+    return out
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -183,9 +232,16 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise Interrupted(signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    # SIGTERM unwinds like Ctrl-C (staging directories are removed) and exits 143; the
+    # multi-process launcher installs its own handler while it runs
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args.func(args) or 0)
     except ConfigError as e:
@@ -195,8 +251,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"swarm: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("swarm: interrupted", file=sys.stderr)
-        return 130
+        print("swarm: interrupted (Ctrl-C): every process stopped, nothing written", file=sys.stderr)
+        return 128 + int(signal.SIGINT)
+    except Interrupted as e:
+        print(f"swarm: terminated ({signal.Signals(e.signum).name}): every process stopped, "
+              "nothing written", file=sys.stderr)
+        return 128 + e.signum
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 if __name__ == "__main__":  # pragma: no cover

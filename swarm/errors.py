@@ -31,3 +31,16 @@ class DecodeError(SwarmError):
 
 class RuntimeFailure(SwarmError):
     """A multi-process run failed (a child crashed, start-up timed out, ...)."""
+
+
+class OutputError(SwarmError):
+    """A run's output could not be written (a full disk, a read-only directory)."""
+
+
+class Interrupted(BaseException):
+    """Stopped by a signal (SIGTERM, SIGINT) on purpose: not a failure of the run, and not an
+    ``Exception`` (like KeyboardInterrupt); the CLI exits with 128 + ``signum``."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = int(signum)
+        super().__init__(f"stopped by signal {self.signum}")

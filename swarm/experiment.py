@@ -304,8 +304,15 @@ def write_results(path: Path, rows: list[dict[str, Any]], grid_keys: list[str]) 
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
+    from .rundir import probe_dir
+
     exp = load_experiment(args.experiment, engine=args.engine)
-    out = args.out or Path("runs") / f"experiment-{exp.name}"
+    out = Path(args.out or Path("runs") / f"experiment-{exp.name}")
+    if out.exists() and not out.is_dir():
+        raise ConfigError(str(out), "--out", "exists and is not a directory")
+    probe_dir(out, out, "--out")  # an existing directory is resumed
+    if args.jobs < 1:
+        raise ConfigError("--jobs", "", f"must be >= 1, got {args.jobs}")
     n = len(exp.runs())
     print(f"{exp.name}: {n} runs ({len(exp.scenarios)} scenarios x "
           f"{math.prod(len(v) for v in exp.grid.values())} grid points x {len(exp.seeds)} seeds), "

@@ -811,6 +811,10 @@ def options_from_args(args: argparse.Namespace) -> MonitorOptions:
     if args.spawn and not has_display():
         raise ConfigError("swarm monitor", "--spawn", "no display (DISPLAY/WAYLAND_DISPLAY "
                           "unset): use --serve and connect a viewer, or --save FILE")
+    if args.save is not None:
+        from .rundir import check_out_file
+
+        check_out_file(args.save, "--save")
     sinks = Sinks(spawn=spawn, serve=serve, save=args.save, grpc_port=args.grpc_port,
                   bind=args.bind, web_port=args.web_port)
     sinks.check()

@@ -49,7 +49,7 @@ from .rerun_log import (
 )
 
 RECORDING_NAME = "recording.rrd"
-_STAGING = re.compile(r"\.(.+)\.partial-\d+")
+_STAGING = re.compile(r"\.(.+)\.partial-\d+-[0-9a-f]+")
 
 
 def run_id(run_dir: Path, r: RunResult) -> str:
@@ -71,27 +71,34 @@ def rrd_writer(*, style: Style = DEFAULT_STYLE, filename: str = RECORDING_NAME
         run_dir = Path(run_dir)
         write_recording(run_dir / filename, r, recording_id=run_id(run_dir, r), style=style)
 
+    write.filename = filename  # type: ignore[attr-defined]
     return write
 
 
 def write_recording(path: Path, r: RunResult, *, recording_id: str | None = None,
                     style: Style = DEFAULT_STYLE) -> Path:
-    """Write the recording of ``r`` to ``path`` with its blueprint; return ``path``."""
+    """Write the recording of ``r`` to ``path`` with its blueprint; return ``path``.
+
+    Encoded in memory and written by Python, so that a write failure (a full disk) is an
+    ``OSError`` naming ``path``, not a failure inside Rerun's file writer."""
     path = Path(path)
     rid = recording_id or run_id(path.parent, r)
     rec = rr.RecordingStream(APP_ID, recording_id=rid)
     try:
+        stream = rec.binary_stream()
         bounds = map_bounds(r.recorder.x, r.recorder.y, obstacle_set(r.obstacles))
-        rec.save(path, default_blueprint=blueprint(bounds))
+        rec.send_blueprint(blueprint(bounds), make_active=False, make_default=True)
         rec.send_recording_name(rid)
         s = r.scenario
         rec.send_property("run", rr.AnyValues(
             scenario=s.name, engine=r.engine, seed=int(s.seed), dt_s=float(s.dt_s),
             duration_s=float(s.duration_s), n_uav=int(r.formation.n)))
         log_run(rec, r, style=style)
-        rec.flush()
+        data = stream.read(flush=True) or b""
     finally:
         rec.disconnect()
+    with open(path, "wb") as fh:
+        fh.write(data)
     return path
 
 

@@ -8,10 +8,14 @@ A run directory holds ``metrics.json``, ``timeseries.csv``, ``trajectories.png``
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
+import logging
 import os
+import secrets
 import shutil
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from importlib import metadata
@@ -22,6 +26,9 @@ import numpy as np
 import tomli_w
 
 from .engine import RunResult
+from .errors import ConfigError, OutputError
+
+log = logging.getLogger(__name__)
 
 TIMESERIES_COLUMNS = [
     "t_s", "uav", "x_m", "y_m", "psi_rad", "mode", "slot_x_m", "slot_y_m", "deviation_m",
@@ -30,9 +37,13 @@ TIMESERIES_COLUMNS = [
 ]
 
 
-def default_run_dir(name: str, root: Path = Path("runs")) -> Path:
+def default_run_dir(name: str, seed: int, *, engine: str = "inproc", maintenance: bool = True,
+                    root: Path = Path("runs")) -> Path:
+    """``runs/<scenario>[-<engine>][-nomaint]-s<seed>-<date>-<time>-<pid>``: unique across the
+    runs started concurrently on one host (the pid), and saying what was run."""
+    tags = "".join([f"-{engine}" if engine != "inproc" else "", "" if maintenance else "-nomaint"])
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = root / f"{name}-{stamp}"
+    base = root / f"{name}{tags}-s{seed}-{stamp}-{os.getpid()}"
     out, k = base, 1
     while out.exists():
         k += 1
@@ -40,23 +51,118 @@ def default_run_dir(name: str, root: Path = Path("runs")) -> Path:
     return out
 
 
-@contextlib.contextmanager
-def staging(out: Path) -> Iterator[Path]:
-    """Yield a temporary sibling of ``out``; rename it to ``out`` on success, delete it on error."""
+def _is_empty_dir(p: Path) -> bool:
+    return p.is_dir() and not any(p.iterdir())
+
+
+def _cannot_create(out: Path, what: str, parent: Path, e: OSError) -> ConfigError:
+    for p in (parent, *parent.parents):  # a component that exists but is not a directory
+        if p.exists() and not p.is_dir():
+            return ConfigError(str(out), what, f"cannot create it: {p} is not a directory")
+    return ConfigError(str(out), what, f"cannot create {parent}: {e.strerror or e}")
+
+
+def check_out_dir(out: Path, what: str = "--out") -> Path:
+    """Refuse, before any work, a run directory that cannot be written: an existing file,
+    a non-empty directory (an empty one is fine), a parent that cannot be created (a
+    component is a file, no permission, a read-only or full file system) or written in.
+    Creates the missing parents; raises :class:`ConfigError` naming ``out`` and ``what``."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
+    if out.exists() or out.is_symlink():
+        if not out.is_dir():
+            raise ConfigError(str(out), what, "exists and is not a directory")
+        try:
+            if not _is_empty_dir(out):
+                raise ConfigError(str(out), what, "already exists and is not empty: choose another "
+                                  "run directory")
+        except OSError as e:
+            raise ConfigError(str(out), what, f"cannot read it: {e.strerror or e}") from None
+    probe_dir(out.parent, out, what)
+    return out
+
+
+def check_out_file(path: Path, what: str) -> Path:
+    """Refuse, before any work, an output file that cannot be written (a directory, a parent
+    that cannot be created or written in); raises :class:`ConfigError`."""
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(str(path), what, "is a directory, expected a file name")
+    probe_dir(path.parent, path, what)
+    return path
+
+
+def probe_dir(parent: Path, out: Path, what: str) -> None:
+    """Create ``parent`` if needed and prove it writable by making and removing an entry."""
     try:
-        yield tmp
-        if out.exists():
-            raise FileExistsError(f"{out} already exists")
-        os.replace(tmp, out)
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise _cannot_create(out, what, parent, e) from None
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".probe-", dir=parent))
+    except OSError as e:
+        raise ConfigError(str(out), what, f"cannot write in {parent}: {e.strerror or e}") from None
+
+
+class Staged:
+    """The staging directory of a run (``tmp``) and, once it is renamed, where it went
+    (``out``: the requested name, or a free variant of it if that was taken meanwhile)."""
+
+    def __init__(self, tmp: Path, out: Path) -> None:
+        self.tmp = tmp
+        self.out = out
+
+
+_WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM,
+                           errno.EIO, errno.ENOTDIR, errno.EISDIR, errno.EFBIG})
+
+
+@contextlib.contextmanager
+def staging(out: Path) -> Iterator[Staged]:
+    """Yield a temporary sibling of ``out`` to write the run in; rename it to ``out`` when
+    the block succeeds, delete it when it fails: the run directory is complete or absent.
+
+    A failure to create it is a :class:`ConfigError`; a write failure inside the block (a
+    full disk, a read-only directory) an :class:`OutputError`, one line naming the file. If
+    ``out`` was taken meanwhile (a non-empty directory), the finished run goes to the first
+    free ``out-2``, ``out-3``, ... instead of being lost (``Staged.out`` says where)."""
+    out = Path(out)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{secrets.token_hex(3)}"
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.mkdir()
+    except OSError as e:
+        raise _cannot_create(out, "--out", tmp, e) from None
+    st = Staged(tmp, out)
+    try:
+        yield st
+        st.out = _rename_free(tmp, out)
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, ConnectionError) or e.errno not in _WRITE_ERRNOS:
+            raise
+        raise OutputError(f"{out}: cannot write {e.filename or 'the run directory'}: "
+                          f"{e.strerror or e}; no run directory written") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _rename_free(tmp: Path, out: Path) -> Path:
+    """Rename ``tmp`` to ``out`` (which may be an empty directory), or to the first free
+    ``out-<k>`` if ``out`` is taken."""
+    cand, k = out, 1
+    while True:
+        try:
+            if not (cand.exists() and not _is_empty_dir(cand)):
+                os.replace(tmp, cand)
+                if cand != out:
+                    log.warning("%s was taken while the run was written: the run is in %s", out, cand)
+                return cand
+        except OSError as e:
+            if e.errno not in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR, errno.EISDIR):
+                raise
+        k += 1
+        cand = out.parent / f"{out.name}-{k}"
 
 
 def package_versions() -> dict[str, str]:
@@ -107,6 +213,7 @@ def metrics_document(r: RunResult) -> dict[str, Any]:
         "dt_s": s.dt_s,
         "n_uav": r.formation.n,
         "maintenance": s.avoidance.maintenance,
+        "d_safe_m": s.avoidance.d_safe_m,
     }
     doc.update(r.metrics)
     doc["lost"] = r.extra.get("lost", [])
@@ -118,48 +225,53 @@ def metrics_document(r: RunResult) -> dict[str, Any]:
 
 
 def write_run_dir(r: RunResult, out: Path, argv: list[str], *, figures: bool = True,
-                  extra_files: dict[str, Path] | None = None,
                   writers: list[Any] | None = None) -> Path:
-    """Write a complete run directory at ``out`` (atomically) and return it.
+    """Write a complete run directory at ``out`` (atomically, :func:`staging`) and return
+    where it is. ``writers`` are callables ``f(tmpdir, result)`` that add files
+    (recordings)."""
+    with staging(Path(out)) as st:
+        write_run_files(r, st.tmp, argv, figures=figures, writers=writers)
+    return st.out
 
-    ``extra_files`` are copied in (name -> source path), ``writers`` are
-    callables ``f(tmpdir, result)`` that add files (recordings, logs).
-    """
-    out = Path(out)
-    with staging(out) as tmp:
-        with open(tmp / "metrics.json", "w") as fh:
-            json.dump(metrics_document(r), fh, indent=2, sort_keys=False)
-            fh.write("\n")
-        write_timeseries(tmp / "timeseries.csv", r)
-        with open(tmp / "config.toml", "wb") as fh:
-            cfg = r.scenario.to_toml_dict()
-            cfg["formation_resolved"] = r.formation.to_toml_dict()
-            tomli_w.dump(cfg, fh)
-        run = {
-            "scenario": r.scenario.name,
-            "source": r.scenario.source,
-            "engine": r.engine,
-            "seed": r.scenario.seed,
-            "command": argv,
-            "cwd": os.getcwd(),
-            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "versions": package_versions(),
-        }
-        with open(tmp / "run.json", "w") as fh:
-            json.dump(run, fh, indent=2)
-            fh.write("\n")
-        for name, src in (extra_files or {}).items():
-            dst = tmp / name
-            if Path(src).is_dir():
-                shutil.copytree(src, dst)
-            else:
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(src, dst)
-        for w in writers or []:
-            w(tmp, r)
-        if figures:
-            from .plots import plot_errors, plot_trajectories
 
-            plot_trajectories(r, tmp / "trajectories.png")
-            plot_errors(r, tmp / "errors.png")
-    return out
+def write_run_files(r: RunResult, tmp: Path, argv: list[str], *, figures: bool = True,
+                    writers: list[Any] | None = None) -> None:
+    """The files of a run directory, into ``tmp`` (a staging directory). A write error
+    names the file being written."""
+    run = {
+        "scenario": r.scenario.name,
+        "source": r.scenario.source,
+        "engine": r.engine,
+        "seed": r.scenario.seed,
+        "command": argv,
+        "cwd": os.getcwd(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "versions": package_versions(),
+    }
+    cfg = r.scenario.to_toml_dict()
+    cfg["formation_resolved"] = r.formation.to_toml_dict()
+    steps: list[tuple[str, Any]] = [
+        ("metrics.json", lambda p: _write_json(p, metrics_document(r), sort_keys=False)),
+        ("timeseries.csv", lambda p: write_timeseries(p, r)),
+        ("config.toml", lambda p: p.write_bytes(tomli_w.dumps(cfg).encode())),
+        ("run.json", lambda p: _write_json(p, run)),
+    ]
+    steps += [(getattr(w, "filename", "recording"), lambda p, w=w: w(tmp, r)) for w in writers or []]
+    if figures:
+        from .plots import plot_errors, plot_trajectories
+
+        steps += [("trajectories.png", lambda p: plot_trajectories(r, p)),
+                  ("errors.png", lambda p: plot_errors(r, p))]
+    for name, write in steps:
+        try:
+            write(tmp / name)
+        except OSError as e:
+            if e.filename is None:
+                e.filename = name
+            raise
+
+
+def _write_json(path: Path, doc: Any, *, sort_keys: bool = False) -> None:
+    with open(path, "w") as fh:
+        json.dump(doc, fh, indent=2, sort_keys=sort_keys)
+        fh.write("\n")

@@ -37,8 +37,15 @@ ROOT = "swarm"
 
 # ------------------------------------------------------------------ config
 def check_endpoint(ep: str) -> str:
+    """``ep`` if it is a zenoh endpoint ``<proto>/<address>``, with a port in 0-65535 for
+    the IP protocols; else a :class:`ConfigError`."""
     if not _ENDPOINT.match(ep):
         raise ConfigError("--connect/--listen", ep, "expected an endpoint like tcp/127.0.0.1:7447")
+    if not ep.startswith("unixsock-stream/"):
+        addr = ep.split("/", 1)[1].split("#", 1)[0].split("?", 1)[0]
+        port = addr.rsplit(":", 1)[-1] if ":" in addr else ""
+        if not (port.isdecimal() and int(port) <= 65535):
+            raise ConfigError("--connect/--listen", ep, "expected host:port with a port in 0-65535")
     return ep
 
 

@@ -48,15 +48,16 @@ def swarm_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "swarm", *args]
 
 
-def read_line(proc: subprocess.Popen[bytes], timeout_s: float) -> str:
-    """One line of ``proc``'s stdout, waiting at most ``timeout_s``."""
-    assert proc.stdout is not None
+def read_line(proc: subprocess.Popen[bytes], timeout_s: float, *, stderr: bool = False) -> str:
+    """One line of ``proc``'s stdout (or stderr), waiting at most ``timeout_s``."""
+    stream = proc.stderr if stderr else proc.stdout
+    assert stream is not None
     sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
+    sel.register(stream, selectors.EVENT_READ)
     try:
         if not sel.select(timeout_s):
             raise TimeoutError(f"no line from {proc.args} within {timeout_s} s")
-        return proc.stdout.readline().decode()
+        return stream.readline().decode()
     finally:
         sel.close()
 

@@ -173,7 +173,7 @@ def test_rrd_writer_in_a_run_dir(tmp_path: Path, result: RunResult) -> None:
                         writers=[rrd_writer()])
     [store] = RrdReader(out / RECORDING_NAME).recordings()
     assert store.recording_id == "hex-run"  # the run directory's name, not its staging name
-    assert run_id(Path("/x/.hex-run.partial-123"), result) == "hex-run"
+    assert run_id(Path("/x/.hex-run.partial-123-0a1b2c"), result) == "hex-run"
     r2 = dataclasses.replace(result, extra={"run_id": "abc"})
     assert run_id(tmp_path, r2) == "abc"
 

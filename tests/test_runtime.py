@@ -291,13 +291,15 @@ def test_interrupt_leaves_nothing_behind(sig: int, tmp_path: Path, watch_factory
     finally:
         if launcher.poll() is None:
             launcher.kill()
-    assert launcher.returncode == (130 if sig == signal.SIGINT else 1), stderr
+    assert launcher.returncode == 128 + sig, stderr  # 130 for Ctrl-C, 143 for SIGTERM
     gone, alive = psutil.wait_procs(kids, timeout=10)
     assert not [p for p in alive if p.is_running()], "children left behind"
     assert not descendants()
     assert not out.exists() or (out / "metrics.json").exists()
     assert not list(tmp_path.glob(".run.partial-*"))
-    assert (tmp_path / "run.failed" / "logs" / "world.log").exists()
+    # stopped on purpose: nothing kept (logs are kept only when a run fails)
+    assert not list(tmp_path.glob("run.failed*")), stderr
+    assert "nothing written" in stderr and len(stderr.strip().splitlines()) <= 3, stderr
 
 
 # ------------------------------------------------------------------ two runs at once

@@ -69,11 +69,16 @@ def load_world_scenario(args: argparse.Namespace) -> tuple[Any, list[str]]:
 
     ref = args.scenario
     if ref.endswith(".json"):
+        from ..formation import read_text
+
         try:
-            data = json.loads(Path(ref).read_text())
-        except (OSError, ValueError) as e:
-            raise ConfigError(ref, "", f"cannot read the resolved scenario: {e}") from None
-        s = scenario_from_dict(data["scenario"], data["source"], data["base_dir"])
+            data = json.loads(read_text(Path(ref), "JSON"))
+            scen, source, base = data["scenario"], data["source"], data["base_dir"]
+            if not (isinstance(scen, dict) and isinstance(source, str) and isinstance(base, str)):
+                raise ValueError("scenario, source and base_dir must be a table and two strings")
+        except (ValueError, KeyError, TypeError) as e:
+            raise ConfigError(ref, "", f"not a resolved scenario: {e}") from None
+        s = scenario_from_dict(scen, source, base)
         s.load_formation()
         return s, list(data.get("argv", []))
     s = load_scenario(ref, args.overrides, seed=args.seed)
@@ -90,8 +95,10 @@ def cmd_world(args: argparse.Namespace) -> int:
 
     setup_logging("world")
     s, argv = load_world_scenario(args)
-    if args.out is not None and Path(args.out).exists():
-        raise ConfigError(str(args.out), "--out", "already exists")
+    if args.out is not None:
+        from ..rundir import check_out_dir
+
+        check_out_dir(Path(args.out))
     opts = WorldOptions(engine=args.engine, run=args.run, connect=endpoints(args.connect),
                         out=args.out, argv=argv, figures=not args.no_figures,
                         record=not args.no_record, timeout_s=args.timeout_s)

@@ -4,14 +4,15 @@ Every child is a ``python -m swarm ...`` in its own process group, logging to
 ``<run dir>/logs/<name>.log``, and dies with the launcher (PR_SET_PDEATHSIG).
 Start-up waits on readiness (the router's ``ready`` line, then the liveliness
 tokens of the world and of every agent), never on sleeps. The run directory is
-staged in a temporary sibling and renamed when complete; on failure or
-interruption the staging directory is removed and its logs kept under
+staged in a temporary sibling and renamed when complete; when the run fails (a
+crash, a timeout) the staging directory is removed and its logs kept under
 ``<out>.failed/``. Ctrl-C or SIGTERM stops every child (SIGTERM, then SIGKILL
-after a grace period). A child that crashes fails the run with the tail of its
-log; an agent killed by a signal (SIGKILL, SIGTERM) is a lost UAV: the world
-records it and the run goes on. Process faults (``[[faults.process]]``) are the
-world's to time: it asks the launcher (``get swarm/<run>/launcher/kill|restart/<id>``)
-to SIGKILL an agent, or to start a fresh one (logs ``agent-<id>.<n>.log``).
+after a grace period) and keeps nothing: the user stopped the run on purpose. A
+child that crashes fails the run with the tail of its log; an agent killed by a
+signal (SIGKILL, SIGTERM) is a lost UAV: the world records it and the run goes
+on. Process faults (``[[faults.process]]``) are the world's to time: it asks the
+launcher (``get swarm/<run>/launcher/kill|restart/<id>``) to SIGKILL an agent, or
+to start a fresh one (logs ``agent-<id>.<n>.log``).
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ from pathlib import Path
 from typing import Any
 
 from ..config import Scenario
-from ..errors import ConfigError, RuntimeFailure
-from ..rundir import staging
+from ..errors import ConfigError, Interrupted, RuntimeFailure
+from ..rundir import check_out_dir, staging
 from ..transport import Keys, Mesh
 from . import PARENT_ENV
 from .commands import resolved_scenario_file
@@ -239,17 +240,18 @@ def run_multiprocess(s: Scenario, *, engine: str, out: Path, argv: list[str], fi
     :class:`KeyboardInterrupt` on Ctrl-C (every child is stopped either way)."""
     if engine not in ("lockstep", "realtime"):
         raise ConfigError("--engine", "engine", f"not a multi-process engine: {engine!r}")
-    out = Path(out)
-    if out.exists():
-        raise ConfigError(str(out), "--out", "already exists: choose another run directory")
-    holder: dict[str, Launch] = {}
+    out = check_out_dir(Path(out))
+    holder: dict[str, Any] = {}
     try:
         asyncio.run(_launch(s, engine, out, argv, figures, record, rerun, timeout_s, holder))
     finally:
         if "launch" in holder:
             holder["launch"].kill_all_now()
-    with open(out / "metrics.json") as fh:
-        return json.load(fh)  # type: ignore[no-any-return]
+    final: Path = holder["out"]
+    with open(final / "metrics.json") as fh:
+        doc: dict[str, Any] = json.load(fh)
+    doc["run_dir"] = str(final)
+    return doc
 
 
 async def _read_ready(child: Child, timeout_s: float) -> str:
@@ -270,7 +272,7 @@ async def _read_ready(child: Child, timeout_s: float) -> str:
 
 async def _launch(s: Scenario, engine: str, out: Path, argv: list[str], figures: bool,
                   record: bool, rerun: str | None, timeout_s: float,
-                  holder: dict[str, Launch]) -> None:
+                  holder: dict[str, Any]) -> None:
     loop = asyncio.get_running_loop()
     task = asyncio.current_task()
     assert task is not None
@@ -284,7 +286,8 @@ async def _launch(s: Scenario, engine: str, out: Path, argv: list[str], figures:
     run = make_run_id(s.name)
     f = s.load_formation()
     mesh: Mesh | None = None
-    with staging(out) as tmp:
+    with staging(out) as st:
+        tmp = st.tmp
         logs = tmp / "logs"
         logs.mkdir()
         launch = Launch(run, logs)
@@ -342,18 +345,20 @@ async def _launch(s: Scenario, engine: str, out: Path, argv: list[str], figures:
             with contextlib.suppress(BaseException):
                 await asyncio.shield(launch.stop())
             launch.kill_all_now()
-            failed = _failed_dir(out)
+            if terminated:  # stopped on purpose: nothing is kept
+                raise Interrupted(terminated[0]) from None
+            if not isinstance(e, Exception):  # Ctrl-C (KeyboardInterrupt, cancellation)
+                raise
+            failed = _failed_dir(out)  # a failure: its logs are what the user needs
             with contextlib.suppress(OSError):
                 shutil.copytree(logs, failed / "logs")
                 log.warning("logs kept in %s", failed)
-            if terminated:
-                raise RuntimeFailure(f"terminated by SIGTERM; every child stopped; logs in {failed}"
-                                     ) from None
             if isinstance(e, RuntimeFailure):
                 raise RuntimeFailure(f"{e}\n(logs kept in {failed})") from None
             raise
         finally:
             loop.remove_signal_handler(signal.SIGTERM)
+    holder["out"] = st.out  # type: ignore[assignment]
 
 
 async def _start_monitor(launch: Launch, endpoint: str, mode: str, tmp: Path,
