@@ -20,7 +20,7 @@ run: $(STAMP)
 	$(BIN)/swarm run $(SCENARIO)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n $(JOBS) tests
+	$(BIN)/python -m pytest -q -rfE -n $(JOBS) tests
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_engine.py

@@ -1,4 +1,4 @@
-"""Benchmark of the in-process engine (:func:`swarm.engine.run_inprocess`) on this host.
+"""Benchmark of the in-process engine (:func:`swarm.engines.inproc.run_inprocess`) on this host.
 
 Speed is simulated seconds per wall second ("x real time") of a whole run: setup,
 the tick loop and the metrics at the end. Cases:
@@ -15,9 +15,10 @@ on the body-frame error and the integration, all vectorized numpy, which is abou
 the least a numpy step of N UAVs costs. A profiled run gives the share of time in
 each part (sensing, agent, dynamics, recording, metrics).
 
-Prints a markdown table and writes bench/results/engine.json.
+Prints a markdown table (medians over the repetitions, with their range) and writes
+bench/results/engine.json.
 
-    PYTHONPATH=. python bench/bench_engine.py [--quick] [--reps 3]
+    PYTHONPATH=. python bench/bench_engine.py [--quick] [--reps 5]
 """
 
 from __future__ import annotations
@@ -40,10 +41,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from swarm import engine  # noqa: E402
-from swarm.agent import AgentBatch  # noqa: E402
-from swarm.config import Scenario, load_scenario, load_scenario_data, scenario_from_dict  # noqa: E402
-from swarm.formation import Formation, load_formation  # noqa: E402
+from swarm.core.agent import AgentBatch  # noqa: E402
+from swarm.core.agent.avoidance import Avoidance  # noqa: E402
+from swarm.core.config import Scenario, load_scenario, load_scenario_data, scenario_from_dict  # noqa: E402
+from swarm.core.formation import Formation, load_formation  # noqa: E402
+from swarm.engines import inproc  # noqa: E402
 from world.sim import WorldSim  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "engine.json"
@@ -57,7 +59,9 @@ def deep_v(k: int, duration_s: float) -> tuple[Scenario, Formation]:
     data, source, base = load_scenario_data("v-straight")
     data = dict(data, formation=f"v:{k}", duration_s=duration_s)
     data.pop("obstacle", None)
-    return scenario_from_dict(data, source, base), load_formation(f"v:{k}")
+    s = scenario_from_dict(data, source, base)
+    s.use_formation(load_formation(f"v:{k}"))
+    return s, s.flight_formation
 
 
 def cases(quick: bool) -> list[tuple[str, Scenario, Formation]]:
@@ -65,7 +69,7 @@ def cases(quick: bool) -> list[tuple[str, Scenario, Formation]]:
     if quick:
         hex_s = scenario_from_dict(dict(load_scenario_data("hex-straight")[0], duration_s=10.0))
     return [
-        ("hex-straight (all on)", hex_s, hex_s.load_formation()),
+        ("hex-straight (all on)", hex_s, hex_s.flight_formation),
         ("v:500, no obstacle", *deep_v(500, 4.0 if quick else 40.0)),
         ("v:5000, no obstacle", *deep_v(5000, 1.0 if quick else 4.0)),
     ]
@@ -110,10 +114,10 @@ PARTS: dict[str, list[tuple[type | Any, str]]] = {
               (AgentBatch, "on_leader_arrays"), (AgentBatch, "step")],
     "dynamics": [(WorldSim, "heading_trig"), (WorldSim, "advance")],
     "recording": [(WorldSim, "record")],
-    "metrics": [(engine, "compute_metrics")],
+    "metrics": [(inproc, "compute_metrics")],
     "setup": [(WorldSim, "__init__"), (AgentBatch, "__init__")],
 }
-SUB_PARTS = {"agent: obstacle geometry": [(AgentBatch, "_obstacle_lateral")]}
+SUB_PARTS = {"agent: obstacle geometry": [(Avoidance, "y_obs")]}
 
 
 @contextmanager
@@ -147,7 +151,7 @@ def profile(s: Scenario, f: Formation) -> dict[str, float]:
     """Share of a run's wall time per part (the timers cost a few us per tick)."""
     with timed({**PARTS, **SUB_PARTS}) as spent:
         t0 = time.perf_counter()
-        engine.run_inprocess(s, formation=f)
+        inproc.run_inprocess(s)
         total = time.perf_counter() - t0
     shares = {k: v / total for k, v in spent.items()}
     shares["engine loop, other"] = 1.0 - sum(shares[k] for k in PARTS)
@@ -163,10 +167,10 @@ def run_case(name: str, s: Scenario, f: Formation, reps: int) -> dict[str, Any]:
     full, bare, norec = [], [], []
     for _ in range(reps):
         t0 = time.perf_counter()
-        engine.run_inprocess(s, formation=f)
+        inproc.run_inprocess(s)
         full.append(x_real(s, time.perf_counter() - t0))
         t0 = time.perf_counter()
-        engine.run_inprocess(s, formation=f, record=False)
+        inproc.run_inprocess(s, record=False)
         norec.append(x_real(s, time.perf_counter() - t0))
         bare.append(x_real(s, bare_run(s, f)))
     shares = profile(s, f)
@@ -191,14 +195,19 @@ def limits(shares: dict[str, float]) -> str:
     return text + (f" (obstacle geometry {100 * sub:.0f}% of the run)" if sub >= 0.005 else "")
 
 
+def spread(xs: list[float]) -> str:
+    """Median with the range over the repetitions: ``59.6x (57.1-61.0)``."""
+    return f"{statistics.median(xs):.1f}x ({min(xs):.1f}-{max(xs):.1f})" if len(xs) > 1 else f"{xs[0]:.1f}x"
+
+
 def table(results: list[dict[str, Any]]) -> str:
     rows = ["| case | UAVs | simulated | engine, all on | recording off | bare PI + integrate "
             "| engine / bare | where the time goes |",
             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
     for r in results:
         rows.append(
-            f"| {r['case']} | {r['uavs']} | {r['sim_s']:g} s | {r['engine_x_median']:.1f}x "
-            f"| {r['engine_norecord_x_median']:.1f}x | {r['bare_x_median']:.1f}x "
+            f"| {r['case']} | {r['uavs']} | {r['sim_s']:g} s | {spread(r['engine_x'])} "
+            f"| {spread(r['engine_norecord_x'])} | {spread(r['bare_x'])} "
             f"| {r['engine_x_median'] / r['bare_x_median']:.2f} | {limits(r['shares'])} |")
     return "\n".join(rows)
 
@@ -207,12 +216,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="short runs, one repetition (smoke test)")
     ap.add_argument("--reps", type=int, default=None,
-                    help="repetitions per case (default 3, quick 1)")
+                    help="repetitions per case (default 5, quick 1)")
     ap.add_argument("--out", type=Path, default=None,
                     help=f"JSON results file (default {RESULTS.relative_to(ROOT)}, "
                          f"with --quick {RESULTS_QUICK.relative_to(ROOT)})")
     a = ap.parse_args(argv)
-    reps = a.reps if a.reps is not None else (1 if a.quick else 3)
+    reps = a.reps if a.reps is not None else (1 if a.quick else 5)
     out = a.out if a.out is not None else (RESULTS_QUICK if a.quick else RESULTS)
     load0 = os.getloadavg()
     print(f"engine benchmark, {reps} repetition(s){' (quick)' if a.quick else ''}; "

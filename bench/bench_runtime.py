@@ -112,7 +112,7 @@ def swarm_run(out: Path, scenario: str, engine: str, *sets: str, timeout_s: floa
 BARE = r"""
 import sys, time, json, threading
 sys.path.insert(0, sys.argv[3])
-from swarm.transport import open_session
+from swarm.wire.transport import open_session
 role, ep, _, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
 s = open_session(connect=[ep])
 done = threading.Event()
@@ -179,7 +179,7 @@ def find_endpoint(launcher_pid: int, timeout_s: float = 60.0) -> str:
 
 
 def wait_first_tick(endpoint: str, timeout_s: float = 120.0) -> None:
-    from swarm.transport import open_session
+    from swarm.wire.transport import open_session
 
     s = open_session(connect=[endpoint])
     ev = threading.Event()

@@ -215,13 +215,13 @@ export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 read -r DURATION IDS < <("$PY" - "$SCENARIO" "${WORLD_ARGS[@]}" <<'PYEOF'
 import sys
 from swarm.cli import build_parser
-from swarm.errors import SwarmError
+from swarm.core.errors import SwarmError
 from swarm.runtime.commands import load_world_scenario
 try:
     args = build_parser().parse_args(["world", sys.argv[1], "--connect", "tcp/127.0.0.1:1",
                                       *sys.argv[2:]])
     s, _ = load_world_scenario(args)
-    print(s.duration_s, *[int(i) for i in s.load_formation().ids])
+    print(s.duration_s, *[int(i) for i in s.flight_formation.ids])
 except SwarmError as e:
     sys.exit(f"netns: {e}")
 PYEOF

@@ -19,19 +19,20 @@ flipped by corruption come from a second per-link stream
 from __future__ import annotations
 
 import heapq
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from swarm.messages import StateMsg
-
-from .config import FaultsConfig, LinkParams
-from .models import GilbertElliott, corrupt_payload, delay_ms, perturb_state
+from faults.models import GilbertElliott, corrupt_payload, delay_ms, perturb_state
+from swarm.core.errors import DecodeError
+from swarm.core.faults_config import LINK_COUNTERS as COUNTERS
+from swarm.core.faults_config import FaultsConfig, LinkParams
+from swarm.core.formation import Formation
+from swarm.core.messages import StateMsg
 
 SALT = 0xFA17
-COUNTERS = ("sent", "lost", "partitioned", "duplicated", "corrupted", "delivered")
 # layout of the block of uniforms each message on a faulty link draws
 _U_LOSS, _U_GE, _U_DUP, _U_DELAY, _U_REORDER, _U_CORRUPT = 0, 1, 2, 3, 5, 7
 _N_U = 9  # delay, reorder and corrupt have one draw per copy (two copies at most)
@@ -56,6 +57,20 @@ class Delivery:
     corrupted: bool
     sender: int = -1
     receiver: int = -1
+
+
+def usable(d: Delivery, decode: Callable[[bytes, int], Any]) -> Any | None:
+    """The message a receiver may use from copy ``d``: its ``msg``, or, for a corrupted
+    copy, what ``decode(payload, sender)`` makes of its flipped bytes; None (drop and
+    count it) if that raises :class:`DecodeError` or there are no bytes."""
+    if not d.corrupted:
+        return d.msg
+    if d.payload is None:
+        return None
+    try:
+        return decode(d.payload, d.sender)
+    except DecodeError:
+        return None
 
 
 class _Link:
@@ -103,7 +118,7 @@ class FaultLayer:
     """Seeded faults of every link between the UAVs ``ids`` (their layers ``layers``).
 
     ``config`` is the parsed ``[faults]`` table; ``seed`` (>= 0) is the run's
-    seed. Raises :class:`~swarm.errors.ConfigError` if the config names an id or
+    seed. Raises :class:`~swarm.core.errors.ConfigError` if the config names an id or
     a layer the formation lacks.
     """
 
@@ -121,18 +136,16 @@ class FaultLayer:
         self.layer_of = dict(zip(ids, layers, strict=True))
         self._links: dict[tuple[int, int], _Link] = {}
         self._has_partitions = bool(config.partitions)
-        events = []
-        for i, pf in enumerate(config.processes):
-            events.append((pf.kill_at_s, i, 0, "kill", pf.uav))
-            if pf.restart_at_s is not None:
-                events.append((pf.restart_at_s, i, 1, "restart", pf.uav))
-        self._events = sorted(events)
-        self._next_event = 0
 
-    @property
-    def enabled(self) -> bool:
-        """True if some link can alter a message (see :attr:`FaultsConfig.enabled`)."""
-        return self.config.enabled
+    @classmethod
+    def for_formation(cls, config: FaultsConfig, f: Formation, seed: int) -> FaultLayer:
+        """The fault layer of every link of formation ``f`` in a run of ``seed``."""
+        return cls(config, f.ids, [int(x) for x in f.layer], seed)
+
+    def corrupts(self, sender: int, receiver: int) -> bool:
+        """True if the link may corrupt payloads: the sender then hands :meth:`transmit` the
+        message's canonical bytes (those the in-process engine encodes) to flip."""
+        return self._link(sender, receiver).params.corrupt > 0.0
 
     def _link(self, sender: int, receiver: int) -> _Link:
         link = self._links.get((sender, receiver))
@@ -217,18 +230,6 @@ class FaultLayer:
             for k, v in link.counts.items():
                 tot[k] += v
         return tot
-
-    # ------------------------------------------------------------ process faults
-    def process_events(self, now: float) -> list[tuple[str, int]]:
-        """The ``("kill" | "restart", uav_id)`` events due by ``now`` (s) and not yet
-        returned, in time order (ties in file order). Each fires once."""
-        out = []
-        ev = self._events
-        while self._next_event < len(ev) and ev[self._next_event][0] <= now:
-            _, _, _, kind, uav = ev[self._next_event]
-            out.append((kind, uav))
-            self._next_event += 1
-        return out
 
 
 class DelayQueue:

@@ -16,7 +16,7 @@ from statistics import NormalDist
 
 import numpy as np
 
-from swarm.messages import StateMsg
+from swarm.core.messages import StateMsg
 
 SQRT3 = math.sqrt(3.0)
 _N01 = NormalDist()

@@ -4,15 +4,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import signal
 import sys
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from .errors import ConfigError, Interrupted, SwarmError
+import numpy as np
 
-ENGINES = ("inproc", "lockstep", "realtime")
+from swarm import __version__, experiment
+from swarm.core.config import builtin_scenarios, load_scenario
+from swarm.core.enums import ENGINES, Engine
+from swarm.core.errors import ConfigError, Interrupted, SwarmError
+from swarm.core.formation import builtin_formations, check_formation, load_formation, virtual_leader_graph
+from swarm.core.geometry import check_bearing_graph
+from swarm.monitor import cli as monitor_cli
+from swarm.output.rundir import default_run_dir
+from swarm.run import run
+from swarm.runtime import commands as runtime_commands
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -53,14 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_check(sub)
     _add_list(sub)
-    for mod in ("swarm.runtime.commands", "swarm.monitor", "swarm.experiment"):
-        try:
-            m = __import__(mod, fromlist=["add_subcommands"])
-        except ModuleNotFoundError as e:
-            if e.name and mod.startswith(e.name):
-                continue
-            raise
-        m.add_subcommands(sub)
+    for add in (runtime_commands.add_subcommands, monitor_cli.add_subcommands,
+                experiment.add_subcommands):
+        add(sub)
     return ap
 
 
@@ -96,64 +100,38 @@ def print_summary(doc: dict[str, Any], out: Path) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .config import load_scenario
-    from .engine import run_inprocess, with_maintenance
-    from .rundir import check_out_dir, default_run_dir, metrics_document, write_run_dir
-
+    engine = Engine(args.engine)
     s = load_scenario(args.scenario, args.overrides, seed=args.seed)
     if args.no_maintenance:
-        s = with_maintenance(s, False)
-    if args.rerun is not None and args.engine == "inproc":
-        raise ConfigError("--rerun", "", "needs --engine lockstep or realtime (the in-process engine "
-                          "finishes before a viewer is up; it saves recording.rrd: open it with "
-                          "`rerun <run dir>/recording.rrd`)")
+        s = s.with_maintenance(False)
     out = Path(args.out) if args.out else default_run_dir(
-        s.name, s.seed, engine=args.engine, maintenance=s.avoidance.maintenance)
-    check_out_dir(out)  # before any work: a run that cannot be written is not started
+        s.name, s.seed, engine=engine, maintenance=s.avoidance.maintenance)
     argv = ["swarm", *sys.argv[1:]] if sys.argv else []
-    if args.engine == "inproc":
-        if not args.quiet:
-            print(f"swarm: {s.name} [inproc] seed {s.seed}: {s.duration_s:g} s simulated -> {out}",
-                  file=sys.stderr, flush=True)
-        r = run_inprocess(s)
-        writers = []
-        if not args.no_record:
-            from .recording import rrd_writer
 
-            writers.append(rrd_writer())
-        out = write_run_dir(r, out, argv, figures=not args.no_figures, writers=writers)
-        doc = metrics_document(r)
-    else:
-        import logging
-
-        from .runtime.launch import run_multiprocess
-
-        if not args.quiet:  # the launcher says where the router is, for `swarm monitor`
+    def announce() -> None:
+        if args.quiet:
+            return
+        if engine.multiprocess:  # the launcher says where the router is, for `swarm monitor`
             logging.basicConfig(level=logging.INFO, format="swarm: %(message)s", stream=sys.stderr)
+        else:
+            print(f"swarm: {s.name} [{engine}] seed {s.seed}: {s.duration_s:g} s simulated -> {out}",
+                  file=sys.stderr, flush=True)
 
-        doc = run_multiprocess(s, engine=args.engine, out=out, argv=argv,
-                               figures=not args.no_figures, record=not args.no_record,
-                               rerun=args.rerun, timeout_s=args.timeout_s)
-        out = Path(doc.pop("run_dir"))
+    done = run(s, engine, out, argv=argv, figures=not args.no_figures, record=not args.no_record,
+               rerun=args.rerun, timeout_s=args.timeout_s, on_start=announce)
+    assert done.out is not None
     if args.quiet:
-        print(out)
+        print(done.out)
     else:
-        print_summary(doc, out)
+        print_summary(done.doc, done.out)
     return 0
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from .formation import check_formation, load_formation, virtual_leader_graph
-    from .geometry import check_bearing_graph
-
     f = load_formation(args.formation)
     res = check_formation(f)
     # the classical view: real UAVs only, bearing constraints along the slot bearings
-    edges = [(int(f.leader_idx[i][j]), i) for i in range(f.n) if i != f.root
-             for j in sorted({0, 1} if f.n_leaders[i] == 2 else {0})]
-    classical = check_bearing_graph(f.slots, edges, [f.root])
+    classical = check_bearing_graph(f.slots, list(f.links), [f.root])
     pos, vedges, _, vleaders, _ = virtual_leader_graph(f)
     report = {
         "formation": f.name,
@@ -218,17 +196,9 @@ def check_lines(report: dict[str, Any]) -> list[str]:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    from .config import builtin_scenarios
-    from .formation import builtin_formations
-
     print("formations: " + ", ".join(builtin_formations()) + ", v:K (deep V, K layers)")
     print("scenarios:  " + ", ".join(builtin_scenarios()))
-    try:
-        from .experiment import builtin_experiments
-    except ModuleNotFoundError:
-        pass
-    else:
-        print("experiments: " + ", ".join(builtin_experiments()))
+    print("experiments: " + ", ".join(experiment.builtin_experiments()))
     return 0
 
 

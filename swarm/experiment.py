@@ -22,7 +22,6 @@ Experiment file::
 from __future__ import annotations
 
 import argparse
-import csv
 import hashlib
 import itertools
 import json
@@ -37,16 +36,15 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError
+from tqdm import tqdm
 
-RESULT_METRICS = [
-    "max_deviation_m", "mean_deviation_m", "max_deviation_clear_m", "mean_deviation_clear_m",
-    "convergence_time_s", "collisions", "min_interagent_distance_m",
-    "min_interagent_distance_convergence_m", "final_max_deviation_m", "lost_messages",
-    "stale_fraction",
-]
-# per-UAV metrics whose peak over each layer is a results.csv column (layer_column)
-LAYER_METRICS = ("max_deviation_m", "max_deviation_clear_m")
+from swarm.core.config import Scenario, apply_overrides, load_scenario_data, scenario_from_dict
+from swarm.core.enums import ENGINES, Engine
+from swarm.core.errors import ConfigError, SwarmError
+from swarm.core.formation import read_toml
+from swarm.output.results import summarize, write_results
+from swarm.output.rundir import probe_dir
+from swarm.run import run
 
 
 @dataclass
@@ -75,6 +73,8 @@ class Experiment:
 
 
 def run_id(spec: dict[str, Any]) -> str:
+    """The id of one run of a sweep (a grid point and a seed): stable across reruns, the
+    name of its stored result and ``results.csv``'s ``run_id``."""
     key = json.dumps({k: spec[k] for k in ("scenario", "params", "seed", "engine", "fixed")},
                      sort_keys=True)
     stem = Path(spec["scenario"]).stem
@@ -91,8 +91,6 @@ def load_experiment(ref: str, engine: str | None = None) -> Experiment:
         text = (resources.files("swarm") / "data" / "experiments" / f"{ref}.toml").read_text()
         data, src, base = tomllib.loads(text), f"<built-in {ref}>", "."
     else:
-        from .formation import read_toml
-
         path = Path(ref)
         if not path.suffix and not path.exists():
             raise ConfigError(ref, "", f"no such experiment (built-ins: {', '.join(builtin_experiments())})")
@@ -108,9 +106,7 @@ def load_experiment(ref: str, engine: str | None = None) -> Experiment:
     if not isinstance(seeds, list) or not seeds or not all(
             isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
         raise ConfigError(src, "seeds", "must be a non-empty list of non-negative integers")
-    eng = engine or data.get("engine", "inproc")
-    if eng not in ("inproc", "lockstep", "realtime"):
-        raise ConfigError(src, "engine", f"must be inproc, lockstep or realtime, got {eng!r}")
+    eng = str(Engine.parse(engine or data.get("engine", "inproc"), src))
     grid = data.get("grid", {})
     if not isinstance(grid, dict):
         raise ConfigError(src, "grid", "must be a table of dotted keys to lists")
@@ -144,69 +140,22 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def scenario_for(spec: dict[str, Any], source: str = "experiment") -> Any:
-    from .config import apply_overrides, load_scenario_data, scenario_from_dict
-
+def scenario_for(spec: dict[str, Any], source: str = "experiment") -> Scenario:
+    """The scenario of one run of a sweep, validated with its formation; an invalid value is
+    blamed on the experiment file ``source`` and the key."""
     data, src, base = load_scenario_data(spec["scenario"])
     ov = list(spec.get("fixed", {}).items()) + list(spec["params"].items()) + [("seed", spec["seed"])]
     try:
         s = scenario_from_dict(apply_overrides(data, ov), src, base)
-        s.load_formation()
+        s.flight_formation  # noqa: B018 - loads and validates the formation (held)
     except ConfigError as e:
         raise ConfigError(source, e.key, f"{e.message} (in {e.source})") from None
     return s
 
 
-def summarize(spec: dict[str, Any], doc: dict[str, Any]) -> dict[str, Any]:
-    """One results.csv row from a run's metrics document."""
-    row: dict[str, Any] = {"run_id": spec["run_id"], "scenario": Path(spec["scenario"]).stem
-                           if spec["scenario"].endswith(".toml") else spec["scenario"],
-                           "seed": spec["seed"], "engine": spec["engine"]}
-    row.update(spec["params"])
-    for k in RESULT_METRICS:
-        row[k] = doc.get(k)
-    for metric in LAYER_METRICS:  # the peak over each layer's UAVs
-        layers: dict[int, list[float]] = {}
-        for u in doc["uav"].values():
-            if u["layer"] > 0 and u.get(metric) is not None:
-                layers.setdefault(u["layer"], []).append(u[metric])
-        for layer, vals in sorted(layers.items()):
-            row[layer_column(metric, layer)] = max(vals)
-    return row
-
-
-def layer_column(metric: str, layer: int) -> str:
-    """The results.csv column of a per-UAV metric's peak over one layer:
-    ``max_deviation_m`` -> ``max_deviation_layer3_m``."""
-    return f"{metric[:-2]}_layer{layer}_m"
-
-
-def layer_columns(row: dict[str, Any], metric: str) -> dict[int, str]:
-    """Layer -> column of ``metric`` present in a results row."""
-    stem = metric[:-2] + "_layer"
-    out = {}
-    for c in row:
-        if c.startswith(stem) and c.endswith("_m") and c[len(stem):-2].isdecimal():
-            out[int(c[len(stem):-2])] = c
-    return dict(sorted(out.items()))
-
-
 def execute(spec: dict[str, Any]) -> dict[str, Any]:
     """Run one grid point (in a worker process) and return its summary row."""
-    s = scenario_for(spec)
-    if spec["engine"] == "inproc":
-        from .engine import run_inprocess
-        from .rundir import metrics_document
-
-        doc = metrics_document(run_inprocess(s))
-    else:
-        import tempfile
-
-        from .runtime.launch import run_multiprocess
-
-        with tempfile.TemporaryDirectory() as td:
-            doc = run_multiprocess(s, engine=spec["engine"], out=Path(td) / "run", argv=["experiment"],
-                                   figures=False, record=False, rerun=None, timeout_s=60.0)
+    doc = run(scenario_for(spec), Engine(spec["engine"]), None, argv=["experiment"]).doc
     return {"spec": spec, "row": summarize(spec, doc)}
 
 
@@ -223,8 +172,6 @@ def _init_worker() -> None:
 def run_experiment(exp: Experiment, out: Path, jobs: int = 2, progress: bool = True,
                    figures: bool = True) -> Path:
     """Run (or resume) an experiment into ``out``; returns the path of results.csv."""
-    from tqdm import tqdm
-
     out = Path(out)
     rundir = out / "runs"
     rundir.mkdir(parents=True, exist_ok=True)
@@ -275,37 +222,15 @@ def run_experiment(exp: Experiment, out: Path, jobs: int = 2, progress: bool = T
             rows.append(json.loads(p.read_text())["row"])
     csv_path = write_results(out / "results.csv", rows, list(exp.grid))
     if figures and rows:
-        from .experiment_plots import plot_experiment
+        from swarm.output.experiment_plots import plot_experiment  # matplotlib: only for figures
 
         plot_experiment(rows, list(exp.grid), out)
     if failures:
-        from .errors import SwarmError
-
         raise SwarmError(f"{len(failures)} run(s) failed, first: {failures[0]}")
     return csv_path
 
 
-def write_results(path: Path, rows: list[dict[str, Any]], grid_keys: list[str]) -> Path:
-    layer_cols: list[str] = []
-    for m in LAYER_METRICS:
-        found: dict[int, str] = {}
-        for r in rows:
-            found.update(layer_columns(r, m))
-        layer_cols += [found[L] for L in sorted(found)]
-    cols = ["run_id", "scenario", "seed", "engine", *grid_keys, *RESULT_METRICS, *layer_cols]
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in cols})
-    os.replace(tmp, path)
-    return path
-
-
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from .rundir import probe_dir
-
     exp = load_experiment(args.experiment, engine=args.engine)
     out = Path(args.out or Path("runs") / f"experiment-{exp.name}")
     if out.exists() and not out.is_dir():
@@ -327,7 +252,7 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p = sub.add_parser("experiment", help="run a grid of scenarios x parameters x seeds")
     p.add_argument("experiment", help="built-in experiment name or experiment TOML path")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel runs")
-    p.add_argument("--engine", choices=("inproc", "lockstep", "realtime"), default=None)
+    p.add_argument("--engine", choices=ENGINES, default=None)
     p.add_argument("--out", type=Path, default=None, help="output directory (resumable)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--no-figures", action="store_true")

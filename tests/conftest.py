@@ -21,8 +21,8 @@ from typing import Any
 import psutil
 import pytest
 
-from swarm import codec
-from swarm.transport import Keys, open_session
+from swarm.wire import codec
+from swarm.wire.transport import Keys, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
 

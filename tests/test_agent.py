@@ -5,11 +5,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from swarm.config import load_scenario
-from swarm.engine import make_batch
-from swarm.messages import Mode, StateMsg
+from swarm.core.agent import AgentBatch
+from swarm.core.config import load_scenario
+from swarm.core.enums import Mode
+from swarm.core.messages import StateMsg
 from world.dynamics import integrate
-from world.metrics import nominal_slots
+from world.recorder import nominal_slots
 
 
 def msg(uid, x, y, psi, a=0.0, seq=0, t=0.0):
@@ -18,8 +19,8 @@ def msg(uid, x, y, psi, a=0.0, seq=0, t=0.0):
 
 def setup(scenario, uid):
     s = load_scenario(scenario)
-    f = s.load_formation()
-    return s, f, make_batch(s, f, [f.index(uid)])
+    f = s.flight_formation
+    return s, f, AgentBatch.for_scenario(s, f, [f.index(uid)])
 
 
 def R(psi):
@@ -99,7 +100,7 @@ def test_newest_leader_state_wins():
     b.on_leader_state(msg(1, 5.0, 0.0, 0.0, seq=7), now=0.0)
     assert not b.on_leader_state(msg(1, 99.0, 0.0, 0.0, seq=3), now=0.0)
     assert not b.on_leader_state(msg(4, 99.0, 0.0, 0.0, seq=9), now=0.0)  # not my leader
-    assert b.lp[0, 0, 0] == 5.0
+    assert b.leaders.lp[0, 0, 0] == 5.0
 
 
 finite = st.floats(-500, 500, allow_nan=False)

@@ -18,7 +18,7 @@ import pytest
 from conftest import child_env, read_line, swarm_cmd
 
 from swarm.cli import main
-from swarm.rundir import staging
+from swarm.output.rundir import staging
 
 # a run that would take minutes: refusing it fast proves no work was done first
 LONG = ["--set", "duration_s=20000.0"]

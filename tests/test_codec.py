@@ -10,10 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from swarm import codec
-from swarm.codec import AgentReport, CommandReport, RunConfig, WorldPose
-from swarm.errors import DecodeError
-from swarm.messages import Mode, ObstaclesMsg, StateMsg, TickMsg
+from swarm.core.enums import Mode
+from swarm.core.errors import DecodeError
+from swarm.core.messages import AgentReport, CommandReport, ObstaclesMsg, RunConfig, StateMsg, TickMsg, WorldPose
+from swarm.wire import codec
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
 uint = st.integers(min_value=0, max_value=2**63 - 1)
@@ -56,10 +56,10 @@ def test_round_trip_is_exact(msg: object) -> None:
 
 
 def test_config_round_trip() -> None:
-    from swarm.config import load_scenario
+    from swarm.core.config import load_scenario
 
     s = load_scenario("hex-straight")
-    f = s.load_formation()
+    f = s.flight_formation
     msg = RunConfig(run="r1", engine="lockstep", scenario=s.to_toml_dict(), source=s.source,
                     formation=f.to_toml_dict(), ids=f.ids)
     assert codec.decode("config", codec.encode(msg)) == msg

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from swarm.errors import ConfigError
+from swarm.core.errors import ConfigError
 from swarm.experiment import load_experiment, run_experiment
 
 MINI = """

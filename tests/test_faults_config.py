@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from faults.config import LINK_KEYS, FaultsConfig, LinkParams, parse_faults
-from swarm.errors import ConfigError
+from swarm.core.errors import ConfigError
+from swarm.core.faults_config import LINK_KEYS, FaultsConfig, LinkParams, parse_faults
 
 EXAMPLE = """
 [faults]
@@ -223,7 +223,7 @@ def test_check_ids_names_the_entry() -> None:
 
 
 def test_scenario_hook_reports_faults_keys() -> None:
-    from swarm.config import scenario_from_dict
+    from swarm.core.config import scenario_from_dict
 
     with pytest.raises(ConfigError) as e:
         scenario_from_dict({"faults": {"loss": 1.5}}, "s.toml")

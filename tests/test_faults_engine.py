@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from swarm.config import load_scenario
-from swarm.engine import run_inprocess
+from swarm.core.config import load_scenario
+from swarm.engines.inproc import run_inprocess
 
 
 def run(name, *sets):

@@ -12,11 +12,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from faults.config import parse_faults
 from faults.layer import COUNTERS, DelayQueue, Delivery, FaultLayer
 from faults.models import gilbert_elliott_probs
-from swarm.errors import ConfigError
-from swarm.messages import PoseMsg, StateMsg
+from swarm.core.errors import ConfigError
+from swarm.core.faults_config import parse_faults
+from swarm.core.messages import PoseMsg, StateMsg
 
 Z = 5.0
 N = 20_000
@@ -56,7 +56,7 @@ def lost_mask(out: list[list[Delivery]]) -> np.ndarray:
 # ------------------------------------------------------------------ no fault
 def test_no_fault_is_a_wire() -> None:
     fl = layer({})
-    assert not fl.enabled
+    assert not fl.config.enabled
     m = state()
     (d,) = fl.transmit(1, 2, m, now=3.5, payload=b"xyz")
     assert d == Delivery(3.5, m, b"xyz", False, 1, 2)
@@ -319,12 +319,13 @@ def test_process_events_fire_once_in_order() -> None:
     fl = layer({"process": [{"uav": 4, "kill_at_s": 15.0, "restart_at_s": 20.0},
                             {"uav": 2, "kill_at_s": 15.0},
                             {"uav": 5, "kill_at_s": 1.0, "restart_at_s": 30.0}]})
-    assert fl.process_events(0.5) == []
-    assert fl.process_events(1.0) == [("kill", 5)]
-    assert fl.process_events(1.0) == []
-    assert fl.process_events(19.0) == [("kill", 4), ("kill", 2)]
-    assert fl.process_events(100.0) == [("restart", 4), ("restart", 5)]
-    assert fl.process_events(200.0) == []
+    # at the first tick (dt = 0.5 s) at or after its time, ties in file order, each once
+    sched = fl.config.process_schedule(0.5, 200)
+    assert sched == {2: [("kill", 5)], 30: [("kill", 4), ("kill", 2)], 40: [("restart", 4)],
+                     60: [("restart", 5)]}
+    # events after the last tick never fire
+    assert fl.config.process_schedule(0.5, 50) == {2: [("kill", 5)], 30: [("kill", 4), ("kill", 2)],
+                                                   40: [("restart", 4)]}
 
 
 def test_counters_are_plain_and_keyed_by_link() -> None:

@@ -28,7 +28,7 @@ from faults.models import (
     perturb_state,
     uniform_jitter_ms,
 )
-from swarm.messages import StateMsg
+from swarm.core.messages import StateMsg
 
 Z = 5.0  # sigma of every statistical bound
 N = 20_000

@@ -5,8 +5,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from swarm.errors import ConfigError
-from swarm.formation import check_formation, formation_from_dict, load_formation
+from swarm.core.errors import ConfigError
+from swarm.core.formation import check_formation, formation_from_dict, load_formation
 
 
 def test_v_offsets_from_slots():
@@ -75,7 +75,7 @@ def test_invalid_formations_name_the_key(uavs, key):
 
 @pytest.mark.parametrize("name", ["v", "hexagon", "v:3"])
 def test_fast_localizability_agrees_with_the_dense_check(name):
-    from swarm.formation import require_localizable
+    from swarm.core.formation import require_localizable
 
     f = load_formation(name)
     assert check_formation(f).localizable
@@ -83,7 +83,7 @@ def test_fast_localizability_agrees_with_the_dense_check(name):
 
 
 def test_non_localizable_virtual_block_is_named():
-    from swarm.formation import require_localizable
+    from swarm.core.formation import require_localizable
 
     f = load_formation("v:2000")  # 4001 UAVs: the dense check would need a 24000^2 SVD
     require_localizable(f)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from swarm.geometry import (
+from swarm.core.geometry import (
     bearing_laplacian,
     check_bearing_graph,
     circular_mean,

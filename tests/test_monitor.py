@@ -28,23 +28,19 @@ import zenoh
 from conftest import child_env, free_port, read_line, stop, swarm_cmd, wait_for
 from rerun.chunk import RrdReader
 
-from swarm import codec
 from swarm.cli import build_parser
-from swarm.codec import CommandReport, RunConfig
-from swarm.config import load_scenario
-from swarm.engine import RunResult, run_inprocess
-from swarm.errors import ConfigError, RuntimeFailure
-from swarm.messages import StateMsg, TickMsg
-from swarm.monitor import (
-    MonitorCore,
-    monitor_argv,
-    options_from_args,
-    parse_config,
-    pick_run,
-)
-from swarm.recording import recording_entities, write_recording
-from swarm.rerun_log import APP_ID, FAULT_EVENTS, MODE_EVENTS
-from swarm.transport import Keys, open_session
+from swarm.core.config import load_scenario
+from swarm.core.errors import ConfigError, RuntimeFailure
+from swarm.core.messages import CommandReport, RunConfig, StateMsg, TickMsg
+from swarm.engines.inproc import run_inprocess
+from swarm.monitor.cli import monitor_argv, options_from_args
+from swarm.monitor.core import MonitorCore, parse_config
+from swarm.monitor.discovery import pick_run
+from swarm.output.recording import recording_entities, write_recording
+from swarm.output.rerun_log import APP_ID, FAULT_EVENTS, MODE_EVENTS
+from swarm.wire import codec
+from swarm.wire.transport import Keys, open_session
+from world.result import RunResult
 
 RERUN = str(Path(sys.executable).parent / "rerun")  # the viewer/CLI of this rerun-sdk
 
@@ -282,7 +278,7 @@ def test_world_gone_ends_the_core(tmp_path: Path, short_run: RunResult) -> None:
 
 
 def test_parse_config_rejects_a_bad_reply(short_run: RunResult) -> None:
-    from swarm.errors import DecodeError
+    from swarm.core.errors import DecodeError
 
     cfg = run_config(short_run, "x")
     with pytest.raises(DecodeError, match="ids"):

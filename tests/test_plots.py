@@ -19,12 +19,13 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
 from matplotlib.text import Annotation
 
-from swarm import experiment_plots as ep
-from swarm import plots
-from swarm.config import load_scenario
-from swarm.engine import RunResult, run_inprocess
-from swarm.experiment import layer_column
-from swarm.messages import Mode
+from swarm.core.config import load_scenario
+from swarm.core.enums import Mode
+from swarm.engines.inproc import run_inprocess
+from swarm.output import experiment_plots as ep
+from swarm.output import plots
+from swarm.output.results import layer_column
+from world.result import RunResult
 
 
 @pytest.fixture(scope="module")

@@ -14,11 +14,11 @@ import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 
-from swarm.config import load_scenario
-from swarm.engine import RunResult, run_inprocess
-from swarm.formation import Formation, formation_from_dict
-from swarm.recording import RECORDING_NAME, rrd_writer, run_id, write_recording
-from swarm.rerun_log import (
+from swarm.core.config import load_scenario
+from swarm.core.formation import Formation, formation_from_dict
+from swarm.engines.inproc import run_inprocess
+from swarm.output.recording import RECORDING_NAME, recording_id_of, rrd_writer, write_recording
+from swarm.output.rerun_log import (
     APP_ID,
     FAULT_EVENTS,
     LINKS,
@@ -30,7 +30,8 @@ from swarm.rerun_log import (
     virtual_leader_layout,
     virtual_leaders,
 )
-from swarm.rundir import write_run_dir
+from swarm.output.rundir import write_run_dir
+from world.result import RunResult
 
 ROW_ID = "rerun.controls.RowId"
 
@@ -173,9 +174,7 @@ def test_rrd_writer_in_a_run_dir(tmp_path: Path, result: RunResult) -> None:
                         writers=[rrd_writer()])
     [store] = RrdReader(out / RECORDING_NAME).recordings()
     assert store.recording_id == "hex-run"  # the run directory's name, not its staging name
-    assert run_id(Path("/x/.hex-run.partial-123-0a1b2c"), result) == "hex-run"
-    r2 = dataclasses.replace(result, extra={"run_id": "abc"})
-    assert run_id(tmp_path, r2) == "abc"
+    assert recording_id_of(Path("/x/.hex-run.partial-123-0a1b2c")) == "hex-run"
 
 
 def test_lost_agents_and_fault_events(tmp_path: Path, result: RunResult) -> None:

@@ -22,13 +22,12 @@ import pytest
 from conftest import child_env, descendants, stop, swarm_cmd
 from timeseries_util import assert_same_timeseries, read_timeseries
 
-from swarm import codec
-from swarm.codec import CommandReport
-from swarm.config import load_scenario
-from swarm.engine import run_inprocess
-from swarm.messages import StateMsg
-from swarm.rundir import TIMESERIES_COLUMNS, write_timeseries
-from swarm.transport import Keys, open_session
+from swarm.core.config import load_scenario
+from swarm.core.messages import CommandReport, StateMsg
+from swarm.engines.inproc import run_inprocess
+from swarm.output.rundir import TIMESERIES_COLUMNS, write_timeseries
+from swarm.wire import codec
+from swarm.wire.transport import Keys, open_session
 
 pytestmark = [pytest.mark.slow]
 
@@ -379,7 +378,7 @@ def test_world_names_missing_agents(router: str, tmp_path: Path, no_orphans: Non
 def test_launcher_names_missing_processes() -> None:
     import asyncio
 
-    from swarm.errors import RuntimeFailure
+    from swarm.core.errors import RuntimeFailure
     from swarm.runtime.launch import Launch, _wait_up
 
     async def go() -> None:

@@ -4,8 +4,8 @@ import functools
 
 import pytest
 
-from swarm.config import load_scenario
-from swarm.engine import run_inprocess, with_maintenance
+from swarm.core.config import load_scenario
+from swarm.engines.inproc import run_inprocess
 
 SEEDS = (1, 2, 3)
 # docs/ALGORITHM.md §13: who avoids, and who enters maintenance
@@ -19,7 +19,7 @@ EXPECTED = {
 
 @functools.cache
 def run(name, seed, maintenance=True):
-    s = with_maintenance(load_scenario(name, seed=seed), maintenance)
+    s = load_scenario(name, seed=seed).with_maintenance(maintenance)
     return run_inprocess(s)
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from swarm.rundir import TIMESERIES_COLUMNS
+from swarm.output.rundir import TIMESERIES_COLUMNS
 
 
 def read_timeseries(path: Path) -> np.ndarray:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from swarm.geometry import Array
+from swarm.core.geometry import Array
 
 _SMALL_TH = np.array(1e-9)
 _ONE = np.array(1.0)

@@ -12,98 +12,15 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from swarm.formation import Formation
-from swarm.geometry import Array
-from swarm.messages import Mode
-
-CONVERGED_M = 0.5
-SETTLE_FALLBACK_S = 5.0
-HOLD_A_EPS_M = 0.01  # |A| above this: a lateral displacement is being flown or undone
-HOLD_MARGIN_S = 3.0  # a formation-holding phase starts this long after the last one
-
-
-@dataclass
-class Recorder:
-    """Preallocated per-tick arrays (K, N) of a run."""
-
-    n_ticks: int
-    n: int
-    dt_s: float
-    t: Array = field(init=False)
-    x: Array = field(init=False)
-    y: Array = field(init=False)
-    psi: Array = field(init=False)
-    mode: np.ndarray = field(init=False)
-    slot: Array = field(init=False)
-    target: Array = field(init=False)
-    a_m: Array = field(init=False)
-    clearance: Array = field(init=False)
-    cmd: Array = field(init=False)
-    age: Array = field(init=False)
-    k: int = 0
-
-    def __post_init__(self) -> None:
-        # np.full writes every page now: touching fresh pages one tick at a time costs
-        # several times more (one page fault per 4 KiB row piece)
-        K, N = self.n_ticks, self.n
-        self.t = np.full(K, 0.0)
-        self.x = np.full((K, N), 0.0)
-        self.y = np.full((K, N), 0.0)
-        self.psi = np.full((K, N), 0.0)
-        self.mode = np.full((K, N), 0, dtype=np.int8)
-        self.slot = np.full((K, N, 2), 0.0)
-        self.target = np.full((K, N, 2), 0.0)
-        self.a_m = np.full((K, N), 0.0)
-        self.clearance = np.full((K, N), np.inf)
-        self.cmd = np.full((K, N, 3), 0.0)
-        self.age = np.full((K, N), 0.0)
-
-    def record(self, t: float, p: Array, psi: Array, mode: np.ndarray, slot: Array, target: Array,
-               a_m: Array, clearance_min: Array | None, cmd: Array, age: Array | None = None) -> None:
-        k = self.k
-        self.t[k] = t
-        self.x[k] = p[:, 0]
-        self.y[k] = p[:, 1]
-        self.psi[k] = psi
-        self.mode[k] = mode
-        self.slot[k] = slot
-        self.target[k] = target
-        self.a_m[k] = a_m
-        if clearance_min is not None:
-            self.clearance[k] = clearance_min
-        self.cmd[k] = cmd
-        if age is not None:
-            self.age[k] = age
-        self.k = k + 1
-
-    def trim(self) -> None:
-        """Drop unrecorded ticks (a run that ended early)."""
-        k = self.k
-        for name in ("t", "x", "y", "psi", "mode", "slot", "target", "a_m", "clearance", "cmd", "age"):
-            setattr(self, name, getattr(self, name)[:k])
-        self.n_ticks = k
-
-    @property
-    def deviation(self) -> Array:
-        return np.hypot(self.x - self.slot[..., 0], self.y - self.slot[..., 1])
-
-    @property
-    def tracking_error(self) -> Array:
-        return np.hypot(self.x - self.target[..., 0], self.y - self.target[..., 1])
-
-
-def nominal_slots(p_root: Array, psi_root: float, rel_slots: Array) -> Array:
-    """Slots (N, 2) composed from the root's true state through the nominal offsets."""
-    c, s = math.cos(psi_root), math.sin(psi_root)
-    out = np.empty_like(rel_slots)
-    out[:, 0] = p_root[0] + c * rel_slots[:, 0] - s * rel_slots[:, 1]
-    out[:, 1] = p_root[1] + s * rel_slots[:, 0] + c * rel_slots[:, 1]
-    return out
+from swarm.core.config import MetricsConfig
+from swarm.core.enums import Mode
+from swarm.core.formation import Formation
+from swarm.core.geometry import Array
+from world.recorder import Recorder
 
 
 def intervals(mask: np.ndarray, t: Array, dt: float) -> list[list[float]]:
@@ -116,7 +33,8 @@ def intervals(mask: np.ndarray, t: Array, dt: float) -> list[list[float]]:
     return [[round(float(t[a]), 9), round(float(t[b]) + dt, 9)] for a, b in zip(starts, ends, strict=True)]
 
 
-def convergence_time(dev: Array, t: Array, mode: np.ndarray, threshold: float = CONVERGED_M) -> float | None:
+def convergence_time(dev: Array, t: Array, mode: np.ndarray,
+                     threshold: float = MetricsConfig.converged_m) -> float | None:
     """First time after which every deviation stays below ``threshold`` until the
     first avoidance event (or the end of the run)."""
     avoid_any = (mode == int(Mode.AVOIDANCE)).any(axis=1)
@@ -174,14 +92,17 @@ def _sweep(xs: Array, ys: Array) -> tuple[float, int]:
     return best, best_k
 
 
-def compute_metrics(rec: Recorder, f: Formation, *, d_safe_m: float = math.inf) -> dict[str, Any]:
+def compute_metrics(rec: Recorder, f: Formation, *, d_safe_m: float = math.inf,
+                    cfg: MetricsConfig | None = None) -> dict[str, Any]:
     """The metrics of ``metrics.json`` (everything but run identity) from a recording of
-    formation ``f``; ``d_safe_m`` is the avoidance safety distance (``below_d_safe_s``)."""
+    formation ``f``; ``d_safe_m`` is the avoidance safety distance (``below_d_safe_s``),
+    ``cfg`` the thresholds (the scenario's ``[metrics]``, docs/ALGORITHM.md §10)."""
+    cfg = cfg if cfg is not None else MetricsConfig()
     ids, leaders, layer, root = f.ids, f.leaders, f.layer, f.root
     dev = rec.deviation
     t = rec.t
-    conv = convergence_time(dev, t, rec.mode)
-    settle = conv if conv is not None else SETTLE_FALLBACK_S
+    conv = convergence_time(dev, t, rec.mode, cfg.converged_m)
+    settle = conv if conv is not None else cfg.settle_fallback_s
     after = t >= settle - 1e-9
     avoid = rec.mode == int(Mode.AVOIDANCE)
     maint = rec.mode == int(Mode.MAINTENANCE)
@@ -215,13 +136,13 @@ def compute_metrics(rec: Recorder, f: Formation, *, d_safe_m: float = math.inf) 
     avoided, maintained = avoid.any(axis=0), maint.any(axis=0)
     # formation-holding phases: after settling, while no UAV avoids or maintains; what
     # delay, loss and noise do to the formation, without the deliberate avoidance offsets
-    busy = any_avoid | maint.any(axis=1) | (np.abs(rec.a_m) > HOLD_A_EPS_M).any(axis=1)
-    if busy.any():  # and for HOLD_MARGIN_S after, while the formation settles back
-        margin = int(round(HOLD_MARGIN_S / rec.dt_s))
+    busy = any_avoid | maint.any(axis=1) | (np.abs(rec.a_m) > cfg.hold_a_eps_m).any(axis=1)
+    if busy.any():  # and for hold_margin_s after, while the formation settles back
+        margin = int(round(cfg.hold_margin_s / rec.dt_s))
         c = np.concatenate([[0], np.cumsum(busy)])
         k = np.arange(len(t))
         busy = (c[k + 1] - c[np.maximum(k + 1 - margin - 1, 0)]) > 0
-    holding = (t >= settle + HOLD_MARGIN_S - 1e-9) & ~busy
+    holding = (t >= settle + cfg.hold_margin_s - 1e-9) & ~busy
     hold_max = dev[holding].max(axis=0) if holding.any() else nan
     # time spent closer to an obstacle than the avoidance safety distance (Eq 18's d_safe)
     below = np.count_nonzero(rec.clearance < d_safe_m, axis=0) * rec.dt_s

@@ -17,14 +17,13 @@ import math
 
 import numpy as np
 
-from swarm.config import Scenario
-from swarm.formation import Formation
-from swarm.geometry import Array
-
-from . import trajectory as traj
-from .dynamics import heading_trig, integrate, saturate, saturation_bounds
-from .metrics import Recorder, nominal_slots
-from .obstacles import ObstacleSet
+from swarm.core import trajectory as traj
+from swarm.core.config import Scenario
+from swarm.core.formation import Formation
+from swarm.core.geometry import Array
+from swarm.core.obstacles import ObstacleSet
+from world.dynamics import heading_trig, integrate, saturate, saturation_bounds
+from world.recorder import Recorder, nominal_slots
 
 
 def initial_state(s: Scenario, f: Formation, rng: np.random.Generator) -> tuple[Array, Array]:
@@ -61,12 +60,10 @@ class WorldSim:
         self.dt = s.dt_s
         self.n_ticks = n_ticks(s)
         self.rel_slots = f.rel_slots
-        self.alive = np.ones(f.n, dtype=bool)
         self.recorder = Recorder(self.n_ticks, f.n, s.dt_s) if record else None
         cc = s.control
         self._lim = (cc.vx_min_mps, cc.vx_max_mps, cc.vy_max_mps, cc.w_max_radps)
         self._bounds = saturation_bounds(f.n, *self._lim)
-        self.clear_min = np.full(f.n, np.inf)
         self._range = np.array(s.avoidance.sensor_range_m)
         self._no_sensed = np.zeros((f.n, 0), dtype=bool)
 
@@ -99,7 +96,8 @@ class WorldSim:
         return heading_trig(self.psi)
 
     def advance(self, cmd: Array, heading_trig: Array | None = None) -> None:
-        """Saturate (Eq 12) and integrate (Eq 11) one step; lost UAVs keep their last command.
+        """Saturate (Eq 12) and integrate (Eq 11) one step with ``cmd`` held over it (a lost
+        UAV's command is zero: :meth:`world.tick.Ticker.finish`).
 
         ``heading_trig``: :meth:`heading_trig` of this tick, if the caller took it."""
         u = saturate(cmd, *self._lim, bounds=self._bounds)

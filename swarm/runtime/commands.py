@@ -9,10 +9,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
-from ..errors import ConfigError
+from swarm.core.config import load_scenario, scenario_from_dict
+from swarm.core.enums import Engine
+from swarm.core.errors import ConfigError
+from swarm.core.formation import read_text
+from swarm.output.rundir import check_out_dir
+from swarm.runtime.agent_proc import AgentOptions, run_agent
+from swarm.runtime.lifecycle import setup_logging
+from swarm.runtime.router import DEFAULT_LISTEN, run_router
+from swarm.runtime.world_proc import WorldOptions, run_world
+from swarm.wire.transport import endpoints
 
 DEFAULT_RUN = "default"
 
@@ -33,7 +43,7 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p = sub.add_parser("world", help="the world process of a multi-process run")
     p.add_argument("scenario", help="built-in scenario name, scenario TOML, or a resolved .json")
     _connect_arg(p)
-    p.add_argument("--engine", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--engine", choices=[e.value for e in Engine if e.multiprocess], default="lockstep")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="SECTION.KEY=VALUE")
@@ -49,10 +59,6 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
 
 
 def cmd_router(args: argparse.Namespace) -> int:
-    from ..transport import endpoints
-    from . import setup_logging
-    from .router import DEFAULT_LISTEN, run_router
-
     setup_logging("router")
     return run_router(endpoints(args.listen or [DEFAULT_LISTEN]))
 
@@ -65,12 +71,8 @@ def resolved_scenario_file(path: Path, scenario: Any, argv: list[str]) -> None:
 
 
 def load_world_scenario(args: argparse.Namespace) -> tuple[Any, list[str]]:
-    from ..config import load_scenario, scenario_from_dict
-
     ref = args.scenario
     if ref.endswith(".json"):
-        from ..formation import read_text
-
         try:
             data = json.loads(read_text(Path(ref), "JSON"))
             scen, source, base = data["scenario"], data["source"], data["base_dir"]
@@ -79,37 +81,24 @@ def load_world_scenario(args: argparse.Namespace) -> tuple[Any, list[str]]:
         except (ValueError, KeyError, TypeError) as e:
             raise ConfigError(ref, "", f"not a resolved scenario: {e}") from None
         s = scenario_from_dict(scen, source, base)
-        s.load_formation()
+        s.flight_formation  # noqa: B018 - loads and validates the formation (held)
         return s, list(data.get("argv", []))
     s = load_scenario(ref, args.overrides, seed=args.seed)
-    import sys
-
     return s, ["swarm", *sys.argv[1:]]
 
 
 def cmd_world(args: argparse.Namespace) -> int:
-    from world.process import WorldOptions, run_world
-
-    from ..transport import endpoints
-    from . import setup_logging
-
     setup_logging("world")
     s, argv = load_world_scenario(args)
     if args.out is not None:
-        from ..rundir import check_out_dir
-
         check_out_dir(Path(args.out))
-    opts = WorldOptions(engine=args.engine, run=args.run, connect=endpoints(args.connect),
+    opts = WorldOptions(engine=Engine(args.engine), run=args.run, connect=endpoints(args.connect),
                         out=args.out, argv=argv, figures=not args.no_figures,
                         record=not args.no_record, timeout_s=args.timeout_s)
     return run_world(s, opts)
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    from ..transport import endpoints
-    from . import setup_logging
-    from .agent_proc import AgentOptions, run_agent
-
     setup_logging(f"agent-{args.uav}")
     return run_agent(AgentOptions(uav=args.uav, run=args.run, connect=endpoints(args.connect),
                                   timeout_s=args.timeout_s))

@@ -30,12 +30,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..config import Scenario
-from ..errors import ConfigError, Interrupted, RuntimeFailure
-from ..rundir import check_out_dir, staging
-from ..transport import Keys, Mesh
-from . import PARENT_ENV
-from .commands import resolved_scenario_file
+from swarm.core.config import Scenario
+from swarm.core.enums import Engine
+from swarm.core.errors import ConfigError, Interrupted, RuntimeFailure
+from swarm.monitor.cli import monitor_argv
+from swarm.output.rundir import check_out_dir, staging
+from swarm.runtime.commands import resolved_scenario_file
+from swarm.runtime.lifecycle import PARENT_ENV
+from swarm.wire.transport import Keys, Mesh
 
 log = logging.getLogger(__name__)
 
@@ -232,13 +234,13 @@ def _failed_dir(out: Path) -> Path:
     return cand
 
 
-def run_multiprocess(s: Scenario, *, engine: str, out: Path, argv: list[str], figures: bool = True,
+def run_multiprocess(s: Scenario, *, engine: Engine, out: Path, argv: list[str], figures: bool = True,
                      record: bool = True, rerun: str | None = None,
                      timeout_s: float = 60.0) -> dict[str, Any]:
     """Run ``s`` as separate processes over Zenoh and write the run directory ``out``;
     returns its metrics document. Raises :class:`RuntimeFailure` if it fails,
     :class:`KeyboardInterrupt` on Ctrl-C (every child is stopped either way)."""
-    if engine not in ("lockstep", "realtime"):
+    if not engine.multiprocess:
         raise ConfigError("--engine", "engine", f"not a multi-process engine: {engine!r}")
     out = check_out_dir(Path(out))
     holder: dict[str, Any] = {}
@@ -270,7 +272,7 @@ async def _read_ready(child: Child, timeout_s: float) -> str:
     return text[1]
 
 
-async def _launch(s: Scenario, engine: str, out: Path, argv: list[str], figures: bool,
+async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figures: bool,
                   record: bool, rerun: str | None, timeout_s: float,
                   holder: dict[str, Any]) -> None:
     loop = asyncio.get_running_loop()
@@ -284,7 +286,7 @@ async def _launch(s: Scenario, engine: str, out: Path, argv: list[str], figures:
 
     loop.add_signal_handler(signal.SIGTERM, on_sigterm)
     run = make_run_id(s.name)
-    f = s.load_formation()
+    f = s.flight_formation
     mesh: Mesh | None = None
     with staging(out) as st:
         tmp = st.tmp
@@ -305,7 +307,7 @@ async def _launch(s: Scenario, engine: str, out: Path, argv: list[str], figures:
             scen = tmp / ".scenario.json"
             resolved_scenario_file(scen, s, argv)
             result = tmp / ".result"
-            wargs = ["world", str(scen), "--connect", endpoint, "--engine", engine, "--run", run,
+            wargs = ["world", str(scen), "--connect", endpoint, "--engine", engine.value, "--run", run,
                      "--out", str(result), "--timeout-s", f"{timeout_s + 5:g}"]
             if not figures:
                 wargs.append("--no-figures")
@@ -365,8 +367,6 @@ async def _start_monitor(launch: Launch, endpoint: str, mode: str, tmp: Path,
                          deadline: float) -> None:
     """``swarm monitor`` (Rerun live view), once the world answers its config and before
     any agent starts, so that a lockstep run is logged from its first tick."""
-    from ..monitor import monitor_argv
-
     await _wait_up(launch, (), deadline)  # the world alone
     save = tmp / "live.rrd" if mode == "save" else None
     mon = await launch.spawn("monitor", "monitor", monitor_argv(endpoint, launch.run, mode, save),
@@ -405,10 +405,10 @@ async def _wait_up(launch: Launch, ids: tuple[int, ...], deadline: float) -> Non
         await launch.wait_changed(left)
 
 
-async def _wait_world(launch: Launch, s: Scenario, engine: str) -> None:
+async def _wait_world(launch: Launch, s: Scenario, engine: Engine) -> None:
     loop = asyncio.get_running_loop()
     world = next(c for c in launch.children if c.role == "world")
-    limit = s.duration_s * 1.5 + 60.0 if engine == "realtime" else max(120.0, 10.0 * s.duration_s)
+    limit = s.duration_s * 1.5 + 60.0 if engine is Engine.REALTIME else max(120.0, 10.0 * s.duration_s)
     deadline = loop.time() + limit
     while world.running:
         bad = launch.failure()

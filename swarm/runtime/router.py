@@ -12,8 +12,10 @@ import signal
 import sys
 from collections.abc import Sequence
 
-from ..transport import open_session
-from . import die_with_parent
+import psutil
+
+from swarm.runtime.lifecycle import die_with_parent
+from swarm.wire.transport import open_session
 
 log = logging.getLogger(__name__)
 
@@ -24,8 +26,6 @@ def bound_endpoints(listen: Sequence[str]) -> list[str]:
     """``listen`` with every ``:0`` port replaced by the TCP port this process listens on."""
     if not any(ep.endswith(":0") for ep in listen):
         return list(listen)
-    import psutil
-
     ports = sorted({c.laddr.port for c in psutil.Process().net_connections(kind="tcp")
                     if c.status == psutil.CONN_LISTEN})
     out = []

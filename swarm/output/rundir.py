@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from .engine import RunResult
-from .errors import ConfigError, OutputError
+from swarm.core.errors import ConfigError, OutputError
+from world.result import RunResult
 
 log = logging.getLogger(__name__)
 
@@ -258,7 +258,7 @@ def write_run_files(r: RunResult, tmp: Path, argv: list[str], *, figures: bool =
     ]
     steps += [(getattr(w, "filename", "recording"), lambda p, w=w: w(tmp, r)) for w in writers or []]
     if figures:
-        from .plots import plot_errors, plot_trajectories
+        from swarm.output.plots import plot_errors, plot_trajectories  # matplotlib: only for figures
 
         steps += [("trajectories.png", lambda p: plot_trajectories(r, p)),
                   ("errors.png", lambda p: plot_errors(r, p))]

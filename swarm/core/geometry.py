@@ -133,3 +133,13 @@ def localize(
     pl = np.asarray(positions_leaders, dtype=float).reshape(-1)
     pf = -np.linalg.solve(L[np.ix_(fi, fi)], L[np.ix_(fi, li)] @ pl)
     return pf.reshape(-1, 2)
+
+
+def as_selector(idx: np.ndarray, n: int) -> slice | np.ndarray:
+    """Sorted indices ``idx`` (into an axis of length ``n``) as a slice when they are one
+    contiguous range, so that indexing with them gives views instead of copies."""
+    if idx.size == 0:
+        return slice(0, 0)
+    if idx[-1] - idx[0] + 1 == idx.size:
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx

@@ -3,7 +3,7 @@
 One place owns the entity paths, the colours, the static scene (obstacles,
 series styles, the map's y-up display transform), the blueprint and the
 geometry of what is drawn (nominal slots, virtual leaders, leader-follower
-links), so that a recording written after a run (:mod:`swarm.recording`) and a
+links), so that a recording written after a run (:mod:`swarm.output.recording`) and a
 monitor logging zenoh state messages live (:class:`LiveLogger`) show the same
 entities in the same way. docs/RERUN.md describes every entity.
 
@@ -20,18 +20,18 @@ import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from world.metrics import nominal_slots
-from world.obstacles import ObstacleSet
-
-from .formation import Formation
-from .geometry import Array
-from .messages import Mode, StateMsg
+from swarm.core.enums import Mode
+from swarm.core.formation import Formation
+from swarm.core.geometry import Array
+from swarm.core.messages import StateMsg
+from swarm.core.obstacles import ObstacleSet
+from world.recorder import nominal_slots
 
 APP_ID = "bearing-swarm"
 TIMELINE = "sim_time"
@@ -162,17 +162,6 @@ def link_class(age_s: Array, style: Style) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- geometry
-def link_pairs(f: Formation) -> list[tuple[int, int]]:
-    """(leader index, follower index) of every leader-follower link, in formation order."""
-    out: list[tuple[int, int]] = []
-    for i in range(f.n):
-        if i == f.root:
-            continue
-        for lead in dict.fromkeys(int(x) for x in f.leader_idx[i]):
-            out.append((lead, i))
-    return out
-
-
 @dataclass(frozen=True)
 class VirtualLeaderLayout:
     """Which virtual leaders each follower has: one longitudinal per distinct
@@ -324,7 +313,7 @@ def log_static(rec: rr.RecordingStream, f: Formation,
     rec.log(VIRTUAL_LEADERS, rr.Points2D.from_fields(
         radii=0.35, colors=VIRTUAL_LEADER_RGBA, labels=list(layout.names), show_labels=False,
         draw_order=25.0), static=True)
-    pairs = link_pairs(f)
+    pairs = list(f.links)
     rec.log(LINKS, rr.LineStrips2D.from_fields(
         radii=0.08, labels=[f"{f.ids[a]} -> {f.ids[b]}" for a, b in pairs], show_labels=False,
         draw_order=15.0), static=True)
@@ -350,6 +339,16 @@ def blueprint(bounds: rrb.VisualBounds2D | None = None) -> rrb.Blueprint:
 
 
 # ---------------------------------------------------------------- live logging
+class FormationState(NamedTuple):
+    """The states of every UAV at one instant (arrays over formation indices; NaN unknown)."""
+
+    x: Array
+    y: Array
+    psi: Array
+    age: Array  # newest leader message age, s
+    target: Array  # (N, 2) p*
+
+
 class LiveLogger:
     """Log a running swarm one state at a time, on the entities of a saved recording.
 
@@ -377,7 +376,7 @@ class LiveLogger:
         self._lost = np.zeros(n, dtype=bool)
         self._trail: list[deque[tuple[float, float, float]]] = [deque() for _ in range(n)]
         self._layout = virtual_leader_layout(formation)
-        self._pairs = link_pairs(formation)
+        self._pairs = list(formation.links)
         self._link_class: np.ndarray | None = None
         if static:
             log_static(rec, formation, obstacles, style)
@@ -424,28 +423,32 @@ class LiveLogger:
         """:meth:`log_state` from a decoded state message."""
         self.log_state(msg.uav, msg.t_s, msg.x_m, msg.y_m, msg.psi_rad, msg.mode, msg.a_m, age_s)
 
-    def log_formation(self, t_s: float) -> None:
-        """Slots, targets, virtual leaders, links and deviations from the newest states."""
+    def log_formation(self, t_s: float, at: FormationState | None = None) -> None:
+        """Slots, targets, virtual leaders, links and deviations from the states ``at`` one
+        instant (default: the newest state logged of each UAV)."""
         f, rec = self.formation, self.rec
-        known = np.isfinite(self._x)
+        if at is None:
+            at = FormationState(self._x, self._y, self._psi, self._age, self._target)
+        x, y, psi, age, target = at
+        known = np.isfinite(x)
         if not known[f.root]:
             return
         self._time(t_s)
-        p_root = np.array([self._x[f.root], self._y[f.root]])
-        slots = nominal_slots(p_root, float(self._psi[f.root]), f.rel_slots)
+        p_root = np.array([x[f.root], y[f.root]])
+        slots = nominal_slots(p_root, float(psi[f.root]), f.rel_slots)
         rec.log(SLOTS, rr.Points2D(slots))
         for i in np.flatnonzero(known):
-            dev = math.hypot(self._x[i] - slots[i, 0], self._y[i] - slots[i, 1])
+            dev = math.hypot(x[i] - slots[i, 0], y[i] - slots[i, 1])
             rec.log(metric_path("deviation", f.ids[i]), rr.Scalars(dev))
-        if np.isfinite(self._target).all():
-            rec.log(TARGETS, rr.Points2D(self._target))
+        if np.isfinite(target).all():
+            rec.log(TARGETS, rr.Points2D(target))
         if not known.all():
             return
-        q = virtual_leaders(f, self._layout, self._x, self._y, self._psi)
+        q = virtual_leaders(f, self._layout, x, y, psi)
         rec.log(VIRTUAL_LEADERS, rr.Points2D(q))
         if self._pairs:
-            strips = [[(self._x[a], self._y[a]), (self._x[b], self._y[b])] for a, b in self._pairs]
-            cls = link_class(np.array([self._age[b] for _, b in self._pairs]), self.style)
+            strips = [[(x[a], y[a]), (x[b], y[b])] for a, b in self._pairs]
+            cls = link_class(np.array([age[b] for _, b in self._pairs]), self.style)
             if self._link_class is None or not np.array_equal(cls, self._link_class):
                 self._link_class = cls
                 colours = np.array(LINK_RGBA, dtype=np.uint32)[cls]

@@ -31,11 +31,9 @@ from matplotlib.patches import Circle, Patch, Polygon  # noqa: E402
 from matplotlib.text import Annotation, Text  # noqa: E402
 from matplotlib.transforms import Bbox, offset_copy  # noqa: E402
 
-from world.metrics import CONVERGED_M, SETTLE_FALLBACK_S  # noqa: E402
-from world.obstacles import ObstacleSet  # noqa: E402
-
-from .engine import RunResult  # noqa: E402
-from .messages import Mode  # noqa: E402
+from swarm.core.enums import Mode  # noqa: E402
+from swarm.core.obstacles import ObstacleSet  # noqa: E402
+from world.result import RunResult  # noqa: E402
 
 MODE_COLOURS = {
     int(Mode.LEADER): "#000000",
@@ -354,7 +352,7 @@ def plot_trajectories(r: RunResult, path: Path) -> Figure:
 # errors
 
 
-def panel_top(t: np.ndarray, curves: Sequence[np.ndarray], t_from: float, floor: float = 2 * CONVERGED_M,
+def panel_top(t: np.ndarray, curves: Sequence[np.ndarray], t_from: float, floor: float = 1.0,
               headroom: float = 1.25, slack: float = 2.0) -> float:
     """Upper y-limit of an error panel: ``headroom`` x the peak of the curves from ``t_from``
     on (the part of the run after convergence), at least ``floor``; the whole run's peak
@@ -423,8 +421,9 @@ def errors_figure(r: RunResult) -> Figure:
     dev = rec.deviation
     trk = np.where(rec.mode == int(Mode.WAITING), np.nan, rec.tracking_error)  # no target while waiting
     t = rec.t
+    mc = r.scenario.metrics
     conv = r.metrics.get("convergence_time_s")
-    t_from = conv if conv is not None else SETTLE_FALLBACK_S
+    t_from = conv if conv is not None else mc.settle_fallback_s
     dev_c, trk_c = "k", "#ff7f0e"
     any_clipped = False
     if t.size:
@@ -438,10 +437,10 @@ def errors_figure(r: RunResult) -> Figure:
             ax.axvspan(t0, t1, color=MODE_COLOURS[int(Mode.MAINTENANCE)], alpha=0.18, lw=0)
         ax.plot(t, dev[:, i], color=dev_c, lw=1.0)
         ax.plot(t, trk[:, i], color=trk_c, lw=0.8, ls="--")
-        ax.axhline(CONVERGED_M, color="0.4", lw=0.7, ls=":")
+        ax.axhline(mc.converged_m, color="0.4", lw=0.7, ls=":")
         if conv is not None:
             ax.axvline(conv, color="#9467bd", lw=0.8, ls="-.")
-        top = panel_top(t, [dev[:, i], trk[:, i]], t_from)
+        top = panel_top(t, [dev[:, i], trk[:, i]], t_from, floor=2 * mc.converged_m)
         ax.set_ylim(0, top)
         any_clipped |= bool(mark_clipped(ax, t, [(dev[:, i], dev_c), (trk[:, i], trk_c)], top))
         ax.set_ylabel(f"UAV {uid} [m]", fontsize=8)
@@ -452,7 +451,7 @@ def errors_figure(r: RunResult) -> Figure:
         Line2D([], [], color=trk_c, lw=0.8, ls="--", label="tracking error (from the target)"),
         Patch(color=MODE_COLOURS[int(Mode.AVOIDANCE)], alpha=0.3, label="avoidance mode"),
         Patch(color=MODE_COLOURS[int(Mode.MAINTENANCE)], alpha=0.3, label="maintenance mode"),
-        Line2D([], [], color="0.4", lw=0.7, ls=":", label=f"convergence threshold {CONVERGED_M:g} m"),
+        Line2D([], [], color="0.4", lw=0.7, ls=":", label=f"convergence threshold {mc.converged_m:g} m"),
     ]
     if conv is not None:
         handles.append(Line2D([], [], color="#9467bd", lw=0.8, ls="-.", label=f"converged, t = {conv:.2f} s"))
@@ -462,7 +461,7 @@ def errors_figure(r: RunResult) -> Figure:
     fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=7, frameon=False)
     axes[-1, 0].set_xlabel("t [s]")
     scale = (f"panels scaled to the run after convergence ({conv:.2f} s)" if conv is not None
-             else f"never converged; panels scaled to the run after {SETTLE_FALLBACK_S:g} s")
+             else f"never converged; panels scaled to the run after {mc.settle_fallback_s:g} s")
     fig.suptitle(f"{r.scenario.name} ({f.name}, seed {r.scenario.seed}): deviation per follower; {scale}",
                  fontsize=9)
     return fig

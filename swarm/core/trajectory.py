@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarm.geometry import Array
+from swarm.core.geometry import Array
 
 
 @dataclass(frozen=True)
@@ -89,7 +89,7 @@ class Waypoints(Trajectory):
 
 
 def from_config(cfg: object) -> Trajectory:
-    """Build from a :class:`swarm.config.LeaderConfig`."""
+    """Build from a :class:`swarm.core.config.LeaderConfig`."""
     kind = cfg.trajectory  # type: ignore[attr-defined]
     start = tuple(cfg.start)  # type: ignore[attr-defined]
     if kind == "straight":

@@ -30,7 +30,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch, Rectangle  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from .experiment import layer_column, layer_columns  # noqa: E402
+from swarm.output.results import layer_column, layer_columns  # noqa: E402
 
 DELAY, LOSS, MODEL, COMP, NOISE, FORM = ("faults.delay_ms", "faults.loss", "faults.loss_model",
                                          "faults.compensation", "faults.noise_pos_m", "formation")

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from swarm.geometry import Array
+from swarm.core.geometry import Array
 
 _ZERO = np.array(0.0)  # numpy mixes 0-d arrays with arrays faster than Python floats
 
@@ -63,10 +63,6 @@ class ObstacleSet:
                             "size": [float(2 * self.half[m, 0]), float(2 * self.half[m, 1])],
                             "angle_rad": float(self.angle[m])})
         return out
-
-    def subset(self, mask: np.ndarray) -> ObstacleSet:
-        return ObstacleSet(self.kind[mask], self.center[mask], self.radius[mask], self.half[mask],
-                           self.angle[mask], self.ids[mask])
 
     def vertices(self) -> Array:
         """Rect corners (M, 4, 2), counter-clockwise; circles get their centre four times."""

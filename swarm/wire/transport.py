@@ -24,7 +24,7 @@ from typing import Any
 
 import zenoh
 
-from .errors import ConfigError
+from swarm.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -281,28 +281,26 @@ class Mesh:
     order by :meth:`close` (a session left open with callback subscribers hangs the
     interpreter at exit)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, loop: asyncio.AbstractEventLoop,
-                 *, reliable: bool = True) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, loop: asyncio.AbstractEventLoop) -> None:
         self.session = session
         self.keys = keys
         self.inbox = Inbox(loop)
-        self.reliable = reliable
         self._entities: list[Any] = []
 
     @classmethod
     def open(cls, keys: Keys, loop: asyncio.AbstractEventLoop, *, connect: Sequence[str],
-             lease_ms: int | None = None, reliable: bool = True,
-             connect_timeout_ms: int | None = None) -> Mesh:
+             lease_ms: int | None = None, connect_timeout_ms: int | None = None) -> Mesh:
         s = open_session(mode="client", connect=connect, lease_ms=lease_ms,
                          connect_timeout_ms=connect_timeout_ms)
-        return cls(s, keys, loop, reliable=reliable)
+        return cls(s, keys, loop)
 
-    def publisher(self, key: str, *, express: bool | None = None) -> zenoh.Publisher:
-        """A publisher at real-time priority. ``reliable`` meshes block on congestion
-        (lockstep: nothing may be lost); otherwise congested samples drop and the newest
-        data wins (realtime). Not express by default: an idle link sends at once anyway,
-        and a burst (the world's tick) shares frames, at a quarter of the CPU per message."""
-        cc = zenoh.CongestionControl.BLOCK if self.reliable else zenoh.CongestionControl.DROP
+    def publisher(self, key: str, *, reliable: bool, express: bool | None = None) -> zenoh.Publisher:
+        """A publisher at real-time priority. ``reliable`` ones block on congestion
+        (lockstep, and rare messages that must arrive); the others drop congested samples
+        and the newest data wins (realtime). Not express by default: an idle link sends at
+        once anyway, and a burst (the world's tick) shares frames, at a quarter of the CPU
+        per message."""
+        cc = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
         ex = EXPRESS if express is None else express
         pub = self.session.declare_publisher(key, express=ex, congestion_control=cc,
                                              priority=zenoh.Priority.REAL_TIME)

@@ -1,7 +1,11 @@
 """The ``[faults]`` table of a scenario: TOML decoded into frozen dataclasses, strictly.
 
+Part of the scenario's schema (the core's configuration); the fault layer that applies
+it is :mod:`faults.layer`, the process-fault schedule is the world's
+(:meth:`FaultsConfig.process_schedule`).
+
 Unknown keys, wrong types, out-of-range and non-finite numbers raise
-:class:`~swarm.errors.ConfigError` naming the file and the dotted key
+:class:`~swarm.core.errors.ConfigError` naming the file and the dotted key
 (``faults.loss``, ``faults.link[0].from``, ...). Every default means "no
 fault", so an empty table is a fault-free run.
 
@@ -11,6 +15,7 @@ Layout (``[faults]`` holds the defaults of every directed link)::
     delay_ms = 100.0            # per-link keys: see LinkParams
     loss = 0.1
     compensation = false        # global only
+    compensation_max_s = 1.0    # global only
     stale_after_s = 0.5         # global only
     [[faults.link]]             # overrides for a selection of links, later entries win
     from = [3]                  # or from_layers = [..]; omitted: every sender
@@ -37,9 +42,11 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from swarm.errors import ConfigError
+from swarm.core.errors import ConfigError
 
 JITTER_KINDS = ("uniform", "normal", "pareto")
+# the fault layer's counters of one link (faults.layer.FaultLayer.link_counters)
+LINK_COUNTERS = ("sent", "lost", "partitioned", "duplicated", "corrupted", "delivered")
 LOSS_MODELS = ("bernoulli", "gilbert-elliott")
 
 
@@ -102,6 +109,14 @@ class LinkSelector:
     sender_layers: frozenset[int] | None = None
     receiver_layers: frozenset[int] | None = None
 
+    def to_table(self) -> dict[str, list[int]]:
+        out = {}
+        for name, got in zip(_SELECT_KEYS, (self.senders, self.receivers, self.sender_layers,
+                                            self.receiver_layers), strict=True):
+            if got is not None:
+                out[name] = sorted(got)
+        return out
+
     def matches(self, sender: int, receiver: int, sender_layer: int, receiver_layer: int) -> bool:
         return ((self.senders is None or sender in self.senders)
                 and (self.receivers is None or receiver in self.receivers)
@@ -156,6 +171,7 @@ class FaultsConfig:
     partitions: tuple[Partition, ...] = ()
     processes: tuple[ProcessFault, ...] = ()
     source: str = "<built-in>"
+    compensation_max_s: float = 1.0  # longest extrapolation of a leader state, s
 
     @property
     def enabled(self) -> bool:
@@ -163,6 +179,45 @@ class FaultsConfig:
         if not self.link.clean or self.partitions:
             return True
         return any(not dataclasses.replace(self.link, **o.values).clean for o in self.links)
+
+    def process_schedule(self, dt_s: float, n_ticks: int) -> dict[int, list[tuple[str, int]]]:
+        """The ``[[faults.process]]`` events by tick: ``("kill" | "restart", uav)`` at the
+        first tick k with ``k dt_s >=`` the event's time, in time order (ties in file
+        order, a kill before its restart); events after the last tick never fire."""
+        events = []
+        for i, pf in enumerate(self.processes):
+            events.append((pf.kill_at_s, i, 0, "kill", pf.uav))
+            if pf.restart_at_s is not None:
+                events.append((pf.restart_at_s, i, 1, "restart", pf.uav))
+        events.sort()
+        out: dict[int, list[tuple[str, int]]] = {}
+        j = 0
+        for k in range(n_ticks):
+            if j == len(events):
+                break
+            now = k * dt_s
+            while j < len(events) and events[j][0] <= now:
+                out.setdefault(k, []).append((events[j][3], events[j][4]))
+                j += 1
+        return out
+
+    def to_table(self) -> dict[str, Any]:
+        """The ``[faults]`` table this config parses from, every default filled in:
+        ``parse_faults(c.to_table(), c.source) == c``."""
+        t: dict[str, Any] = {k: _plain(getattr(self.link, k)) for k in LINK_KEYS}
+        t.update(compensation=self.compensation, compensation_max_s=self.compensation_max_s,
+                 stale_after_s=self.stale_after_s)
+        if self.links:
+            t["link"] = [{**o.select.to_table(), **{k: _plain(v) for k, v in o.values.items()}}
+                         for o in self.links]
+        if self.partitions:
+            t["partition"] = [{"t0_s": p.t0_s, "t1_s": p.t1_s, **p.select.to_table()}
+                              for p in self.partitions]
+        if self.processes:
+            t["process"] = [{"uav": p.uav, "kill_at_s": p.kill_at_s,
+                             **({} if p.restart_at_s is None else {"restart_at_s": p.restart_at_s})}
+                            for p in self.processes]
+        return t
 
     def link_params(self, sender: int, receiver: int, sender_layer: int,
                     receiver_layer: int) -> LinkParams:
@@ -300,8 +355,8 @@ def parse_faults(table: dict[str, Any], source: str) -> FaultsConfig:
     ``source`` names the file for error messages. Raises :class:`ConfigError`.
     """
     src = source
-    t = _table(src, "faults", table,
-               (*LINK_KEYS, "compensation", "stale_after_s", "link", "partition", "process"))
+    t = _table(src, "faults", table, (*LINK_KEYS, "compensation", "compensation_max_s",
+                                      "stale_after_s", "link", "partition", "process"))
     base = {k: _link_value(src, f"faults.{k}", k, t[k]) for k in LINK_KEYS if k in t}
     link = LinkParams(**base)
     _check_gilbert_elliott(src, "faults", link)
@@ -312,6 +367,9 @@ def parse_faults(table: dict[str, Any], source: str) -> FaultsConfig:
     stale = t.get("stale_after_s", FaultsConfig.stale_after_s)
     stale = _bounded(src, "faults.stale_after_s", _number(src, "faults.stale_after_s", stale),
                      above=0.0)
+    comp_max = t.get("compensation_max_s", FaultsConfig.compensation_max_s)
+    comp_max = _bounded(src, "faults.compensation_max_s",
+                        _number(src, "faults.compensation_max_s", comp_max), lo=0.0)
 
     links = []
     for i, e in enumerate(_array(src, "faults.link", t.get("link", []))):
@@ -353,4 +411,9 @@ def parse_faults(table: dict[str, Any], source: str) -> FaultsConfig:
         procs.append(ProcessFault(uav, kill, restart, key))
 
     return FaultsConfig(link, compensation, stale, tuple(links), tuple(parts), tuple(procs),
-                        str(src))
+                        str(src), comp_max)
+
+
+def _plain(v: Any) -> Any:
+    """A value as TOML writes it (tuples as lists)."""
+    return list(v) if isinstance(v, tuple) else v

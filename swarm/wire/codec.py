@@ -14,68 +14,30 @@ float64 on the wire, so values round-trip bit for bit.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import msgpack
 
-from .errors import DecodeError
-from .messages import CommandMsg, Mode, ObstaclesMsg, PoseMsg, StateMsg, TickMsg
+from swarm.core.config import Scenario, scenario_from_dict
+from swarm.core.enums import Engine, Mode
+from swarm.core.errors import ConfigError, DecodeError
+from swarm.core.faults_config import LINK_COUNTERS
+from swarm.core.formation import formation_from_dict
+from swarm.core.messages import (
+    AgentReport,
+    CommandReport,
+    ObstaclesMsg,
+    RunConfig,
+    StateMsg,
+    TickMsg,
+    WorldPose,
+)
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 1 << 20  # larger payloads are rejected before unpacking
 MAX_ITEMS = 4096  # longest list (obstacles, ids, samples) accepted
 
 _MODES = frozenset(int(m) for m in Mode)
-
-
-@dataclass(frozen=True)
-class CommandReport(CommandMsg):
-    """A command (key ``uav/<id>/cmd``) plus what the agent computed with it, which the
-    world records exactly as the in-process engine does (timeseries ``mode``, ``a_m``,
-    ``target_*``)."""
-
-    mode: int  # Mode the agent was in at this tick
-    a_m: float  # absolute lateral displacement A, m
-    target_x_m: float  # target p* the agent steers to, m
-    target_y_m: float
-
-
-@dataclass(frozen=True)
-class WorldPose(PoseMsg):
-    """The world's truth of one UAV (key ``uav/<id>/pose``) and the seq of the obstacles
-    message in force for it: obstacles are sent only when the sensed set changes."""
-
-    obstacles_seq: int  # seq of the ObstaclesMsg that holds what this UAV senses now
-
-
-@dataclass(frozen=True)
-class AgentReport:
-    """An agent's end-of-run statistics (key ``uav/<id>/report``), sent on the last tick."""
-
-    uav: int
-    steps: int  # control steps run
-    deadline_misses: int  # realtime: steps that ended after their control period
-    step_p99_ms: float  # 99th percentile of the step's own compute time, ms
-    cpu_s: float  # process CPU time (user + system), s, start-up included
-    rss_mb: float  # resident set size at the end, MiB
-    rejected: int  # messages this agent dropped as invalid
-    loop_s: float  # wall time from its first control step to its last, s
-    loop_cpu_s: float  # CPU time over that span, s (steady state: loop_cpu_s / loop_s)
-    latency_us: tuple[float, ...] = ()  # sample of leader-state latencies publish->event loop, us
-    rx_latency_us: tuple[float, ...] = ()  # the same samples publish->process (zenoh callback)
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """The world's reply on the queryable ``world/config``: everything an agent needs."""
-
-    run: str  # run id (the ``<run>`` of every key)
-    engine: str  # "lockstep" | "realtime"
-    scenario: dict[str, Any]  # Scenario.to_toml_dict() (formation resolved below)
-    source: str  # where the scenario came from (for messages)
-    formation: dict[str, Any]  # Formation.to_toml_dict()
-    ids: tuple[int, ...]  # UAV ids in formation order
 
 
 Message = StateMsg | CommandReport | WorldPose | ObstaclesMsg | TickMsg | AgentReport | RunConfig
@@ -300,23 +262,54 @@ def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | 
 
 
 # ------------------------------------------------------------------ shared by receivers
-def resolve_config(cfg: RunConfig) -> tuple[Any, Any]:
-    """The (Scenario, Formation) of a world's config reply, validated like a file
+def resolve_config(cfg: RunConfig) -> Scenario:
+    """The scenario of a world's config reply, with its formation, validated like a file
     (:class:`DecodeError` of kind ``config`` if it is not a valid one)."""
-    from .config import scenario_from_dict
-    from .errors import SwarmError
-    from .formation import formation_from_dict
-
     try:
         s = scenario_from_dict(cfg.scenario, f"<world {cfg.run}: {cfg.source}>")
         f = formation_from_dict(cfg.formation, f"<world {cfg.run}: formation>")
-    except SwarmError as e:
-        raise DecodeError("config", getattr(e, "key", "scenario") or "scenario", str(e)) from None
-    if tuple(f.ids) != tuple(cfg.ids):
-        raise DecodeError("config", "ids", "do not match the formation")
-    if cfg.engine not in ("lockstep", "realtime"):
+        if tuple(f.ids) != tuple(cfg.ids):
+            raise DecodeError("config", "ids", "do not match the formation")
+        s.use_formation(f)
+    except ConfigError as e:
+        raise DecodeError("config", e.key or "scenario", str(e)) from None
+    if cfg.engine not in (Engine.LOCKSTEP, Engine.REALTIME):
         raise DecodeError("config", "engine", f"unknown engine {cfg.engine!r}")
-    return s, f
+    return s
+
+
+def encode_fault_counters(uav: int, links: dict[str, dict[str, int]]) -> bytes:
+    """An agent's reply to ``agent/<id>/faults``: its receiving links' fault-layer counters."""
+    return msgpack.packb({"v": SCHEMA_VERSION, "kind": "faults", "uav": int(uav),
+                          "links": {str(k): {str(c): int(n) for c, n in v.items()}
+                                    for k, v in links.items()}}, use_bin_type=True)
+
+
+def decode_fault_counters(payload: bytes) -> dict[str, dict[str, int]] | None:
+    """The links of an :func:`encode_fault_counters` reply; None if it is not a valid one
+    (``"<sender>-><receiver>"`` names, the counters of ``LINK_COUNTERS`` as uints)."""
+    try:
+        m = unpack("faults", payload)
+    except DecodeError:
+        return None
+    links = m.get("links")
+    if set(m) != {"v", "kind", "uav", "links"} or type(links) is not dict or len(links) > MAX_ITEMS:
+        return None
+    out: dict[str, dict[str, int]] = {}
+    for name, c in links.items():
+        parts = name.split("->") if type(name) is str else []
+        if (len(parts) != 2 or not all(p.isdecimal() for p in parts) or type(c) is not dict
+                or set(c) != set(LINK_COUNTERS)
+                or not all(type(v) is int and 0 <= v < 2**63 for v in c.values())):
+            return None
+        out[name] = dict(c)
+    return out
+
+
+def decode_state(payload: bytes, sender: int) -> StateMsg:
+    """A leader's state from its bytes (a corrupted copy is decoded again from them)."""
+    msg: StateMsg = decode("state", payload, sender=sender)
+    return msg
 
 
 def decode_keyed(parsed: tuple[str, int | None], key: str, payload: bytes,

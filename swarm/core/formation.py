@@ -12,14 +12,15 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass
+from functools import cached_property
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError
-from .geometry import Array, BearingCheck, check_bearing_graph
+from swarm.core.errors import ConfigError
+from swarm.core.geometry import Array, BearingCheck, check_bearing_graph
 
 DEFAULT_SPACING_M = 10.0
 CONSTRAINTS = ("virtual", "bearing")
@@ -68,8 +69,15 @@ class Formation:
         """Slots relative to the root's slot (root at the origin), m."""
         return self.slots - self.slots[self.root]
 
-    def followers_of(self, idx: int) -> list[int]:
-        return [k for k in range(self.n) if k != idx and idx in self.leader_idx[k]]
+    @cached_property
+    def links(self) -> tuple[tuple[int, int], ...]:
+        """``(leader, follower)`` formation indices of every leader-follower link, in
+        formation order (a follower's leaders in the order of its ``leaders``)."""
+        out: list[tuple[int, int]] = []
+        for i in range(self.n):
+            if i != self.root:
+                out += [(lead, i) for lead in dict.fromkeys(int(x) for x in self.leader_idx[i])]
+        return tuple(out)
 
     def to_toml_dict(self) -> dict[str, Any]:
         uavs: list[dict[str, Any]] = []

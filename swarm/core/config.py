@@ -1,12 +1,16 @@
-"""Scenario configuration: TOML decoded into documented dataclasses, strictly.
+"""Scenario configuration: a scenario file decoded once into typed, documented dataclasses.
 
 Unknown keys, wrong types, negative gains or limits and non-finite numbers
 raise :class:`ConfigError` naming the file and the dotted key. Defaults are
 those of docs/ALGORITHM.md (§6-8, every one listed in §12), which are choices, hence config.
+The ``[faults]`` table becomes a :class:`~swarm.core.faults_config.FaultsConfig` and the
+formation a validated :class:`~swarm.core.formation.Formation` (``Scenario.flight_formation``),
+each parsed once and carried to every engine.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import tomllib
@@ -15,8 +19,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, get_type_hints
 
-from .errors import ConfigError
-from .formation import Formation, load_formation, read_toml, require_localizable
+from swarm.core.errors import ConfigError
+from swarm.core.faults_config import FaultsConfig, parse_faults
+from swarm.core.formation import Formation, load_formation, read_toml, require_localizable
 
 
 def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
@@ -79,6 +84,20 @@ class AvoidanceConfig:
 
 
 @dataclass
+class MetricsConfig:
+    """Thresholds of the metrics (docs/ALGORITHM.md §10): what counts as converged and as
+    formation-holding. They change what is reported, not how the swarm flies."""
+
+    converged_m: float = _f(0.5, "every deviation below this until the first avoidance: converged, m",
+                            positive=True)
+    settle_fallback_s: float = _f(5.0, "settle time of a run that never converges, s", lo=0.0)
+    hold_a_eps_m: float = _f(0.01, "|A| above this: a displacement is being flown (not holding), m",
+                             lo=0.0)
+    hold_margin_s: float = _f(3.0, "holding starts this long after settling and after each "
+                              "displacement, s", lo=0.0)
+
+
+@dataclass
 class ObstacleConfig:
     """One obstacle: a circle or a rotated rectangle."""
 
@@ -102,45 +121,69 @@ class Scenario:
     init: InitConfig = field(default_factory=InitConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
     obstacle: list[ObstacleConfig] = field(default_factory=list)
-    faults: dict[str, Any] = field(default_factory=dict)
+    faults: FaultsConfig | None = None  # the [faults] table; None: no fault layer
     source: str = field(default="<built-in>", metadata={"internal": True})
     base_dir: str = field(default=".", metadata={"internal": True})
+    _formation: Formation | None = field(default=None, repr=False, compare=False,
+                                         metadata={"internal": True})
 
-    def load_formation(self) -> Formation:
-        base = Path(self.base_dir)
-        try:
-            f = load_formation(self.formation, base_dir=base)
-        except ConfigError as e:
-            if e.source == self.formation:
-                raise ConfigError(self.source, "formation", e.message) from None
-            raise
+    @property
+    def flight_formation(self) -> Formation:
+        """The formation this scenario flies: loaded and validated once (localizable,
+        virtual-leader constraints only, the ``[faults]`` ids and layers in it), then held."""
+        if self._formation is None:
+            base = Path(self.base_dir)
+            try:
+                f = load_formation(self.formation, base_dir=base)
+            except ConfigError as e:
+                if e.source == self.formation:
+                    raise ConfigError(self.source, "formation", e.message) from None
+                raise
+            self.use_formation(f)
+        assert self._formation is not None
+        return self._formation
+
+    def use_formation(self, f: Formation) -> None:
+        """Fly ``f`` (already loaded, e.g. from a world's config reply), validated as
+        :attr:`flight_formation` validates a loaded one."""
         require_localizable(f)
         if any(c != "virtual" for c in f.constraint):
             bad = f.ids[[c != "virtual" for c in f.constraint].index(True)]
             raise ConfigError(f.source, f"uav[id={bad}].constraint",
                               "'bearing' followers can be checked (swarm check) but not flown")
-        return f
+        if self.faults is not None:
+            self.faults.check_ids(f.ids, [int(x) for x in f.layer])
+        self._formation = f
 
-    def fault_config(self) -> Any:
-        """The parsed ``[faults]`` table (:class:`faults.config.FaultsConfig`), None if absent."""
-        if not self.faults:
-            return None
-        from faults.config import parse_faults
-
-        return parse_faults(self.faults, self.source)
+    def with_maintenance(self, on: bool) -> Scenario:
+        """This scenario with formation maintenance (Section 4.3) on or off."""
+        if self.avoidance.maintenance == on:
+            return self
+        return dataclasses.replace(self, avoidance=dataclasses.replace(self.avoidance, maintenance=on))
 
     def to_toml_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d.pop("source")
-        d.pop("base_dir")
-        if not d["faults"]:
-            d.pop("faults")
+        """The resolved scenario as a TOML table (every default filled in): what
+        ``config.toml`` holds and what the world sends its agents."""
+        d: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            if f.metadata.get("internal") or f.name == "faults":
+                continue
+            d[f.name] = _plain(getattr(self, f.name))
+        if self.faults is not None:
+            d["faults"] = self.faults.to_table()
         return d
 
 
+def _plain(v: Any) -> Any:
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return dataclasses.asdict(v)
+    return [_plain(x) for x in v] if isinstance(v, list) else v
+
+
 SECTIONS = {"leader": LeaderConfig, "init": InitConfig, "control": ControlConfig,
-            "avoidance": AvoidanceConfig}
+            "avoidance": AvoidanceConfig, "metrics": MetricsConfig}
 
 
 def _check_value(src: str, key: str, f: dataclasses.Field[Any], typ: Any, v: Any) -> Any:
@@ -201,9 +244,7 @@ def _build(cls: type, data: Any, src: str, prefix: str) -> Any:
                 raise ConfigError(src, key, "must be an array of tables [[obstacle]]")
             kwargs[k] = [_build(ObstacleConfig, o, src, f"obstacle[{i}]") for i, o in enumerate(v)]
         elif k == "faults" and cls is Scenario:
-            if not isinstance(v, dict):
-                raise ConfigError(src, key, "must be a table")
-            kwargs[k] = v
+            kwargs[k] = parse_faults(v, src)
         else:
             kwargs[k] = _check_value(src, key, fields[k], typ, v)
     obj = cls(**kwargs)
@@ -224,10 +265,6 @@ def _validate(s: Scenario) -> None:
     for i, o in enumerate(s.obstacle):
         if o.shape == "rect" and not (o.size[0] > 0 and o.size[1] > 0):
             raise ConfigError(src, f"obstacle[{i}].size", "both sides must be > 0")
-    if s.faults:
-        from faults.config import parse_faults  # late: faults builds on the core
-
-        parse_faults(s.faults, src)
 
 
 def scenario_from_dict(data: dict[str, Any], source: str = "<dict>", base_dir: str = ".") -> Scenario:
@@ -262,8 +299,6 @@ def parse_override(text: str) -> tuple[str, Any]:
 
 def apply_overrides(data: dict[str, Any], overrides: list[tuple[str, Any]]) -> dict[str, Any]:
     """Set dotted keys in a scenario table (a copy), creating sections as needed."""
-    import copy
-
     out = copy.deepcopy(data)
     for key, val in overrides:
         parts = key.split(".")
@@ -311,7 +346,7 @@ def scenario_with_overrides(data: dict[str, Any], source: str, base: str,
 
     def build(d: dict[str, Any]) -> Scenario:
         s = scenario_from_dict(d, source, base)
-        s.load_formation()  # validates the formation too
+        s.flight_formation  # noqa: B018 - loads and validates the formation (held)
         return s
 
     if not overrides:

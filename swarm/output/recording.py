@@ -1,11 +1,11 @@
 """A Rerun recording (``recording.rrd``) of a finished run.
 
-Both engines end with a :class:`~swarm.engine.RunResult`; :func:`rrd_writer`
-returns the writer :func:`swarm.rundir.write_run_dir` calls with the run
+Every engine ends with a :class:`~world.result.RunResult`; :func:`rrd_writer`
+returns the writer :func:`swarm.output.rundir.write_run_dir` calls with the run
 directory being written. The whole run is bulk-logged with ``rr.send_columns``
 (one call per entity and component group, no per-tick Python loop) into a
 recording stream of its own, never Rerun's global one. The entities are those
-of :mod:`swarm.rerun_log` (the live monitor logs the same ones) and are listed
+of :mod:`swarm.output.rerun_log` (the live monitor logs the same ones) and are listed
 in docs/RERUN.md.
 """
 
@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 import rerun as rr
+from rerun.chunk import RrdReader
 
-from .engine import RunResult
-from .rerun_log import (
+from swarm.output.rerun_log import (
     APP_ID,
     DEFAULT_STYLE,
     FAULT_EVENTS,
@@ -35,7 +35,6 @@ from .rerun_log import (
     blueprint,
     heading_path,
     link_class,
-    link_pairs,
     log_static,
     map_bounds,
     metric_path,
@@ -47,17 +46,15 @@ from .rerun_log import (
     virtual_leader_layout,
     virtual_leaders,
 )
+from world.result import RunResult
 
 RECORDING_NAME = "recording.rrd"
 _STAGING = re.compile(r"\.(.+)\.partial-\d+-[0-9a-f]+")
 
 
-def run_id(run_dir: Path, r: RunResult) -> str:
-    """The recording id of a run: ``extra["run_id"]`` if the runtime set one, else
-    the run directory's name (also while it is being written under its staging name)."""
-    rid = r.extra.get("run_id")
-    if rid:
-        return str(rid)
+def recording_id_of(run_dir: Path) -> str:
+    """The recording id of a run: its run directory's name (also while it is being written
+    under its staging name)."""
     name = Path(run_dir).name
     m = _STAGING.fullmatch(name)
     return m.group(1) if m else name
@@ -69,7 +66,7 @@ def rrd_writer(*, style: Style = DEFAULT_STYLE, filename: str = RECORDING_NAME
 
     def write(run_dir: Path, r: RunResult) -> None:
         run_dir = Path(run_dir)
-        write_recording(run_dir / filename, r, recording_id=run_id(run_dir, r), style=style)
+        write_recording(run_dir / filename, r, recording_id=recording_id_of(run_dir), style=style)
 
     write.filename = filename  # type: ignore[attr-defined]
     return write
@@ -82,7 +79,7 @@ def write_recording(path: Path, r: RunResult, *, recording_id: str | None = None
     Encoded in memory and written by Python, so that a write failure (a full disk) is an
     ``OSError`` naming ``path``, not a failure inside Rerun's file writer."""
     path = Path(path)
-    rid = recording_id or run_id(path.parent, r)
+    rid = recording_id or recording_id_of(path.parent)
     rec = rr.RecordingStream(APP_ID, recording_id=rid)
     try:
         stream = rec.binary_stream()
@@ -175,7 +172,7 @@ def _changes(series: np.ndarray) -> np.ndarray:
 
 def _log_links(rec: rr.RecordingStream, r: RunResult, style: Style, t: np.ndarray,
                age: np.ndarray) -> None:
-    pairs = link_pairs(r.formation)
+    pairs = list(r.formation.links)
     if not pairs:
         return
     data = r.recorder
@@ -225,8 +222,6 @@ def _send_text(rec: rr.RecordingStream, path: str,
 
 def recording_entities(path: Path) -> dict[str, Any]:
     """Entity path -> ``{"static": bool, "rows": int}`` of an .rrd file."""
-    from rerun.chunk import RrdReader
-
     out: dict[str, Any] = {}
     for c in RrdReader(path).stream():
         e = out.setdefault(c.entity_path, {"static": True, "rows": 0})

@@ -1,0 +1,123 @@
+"""Messages exchanged on the mesh, as frozen dataclasses with units.
+
+The codec (:mod:`swarm.wire.codec`) owns their wire form (docs/PROTOCOL.md). Times
+are simulated seconds; ``seq`` is the world tick the message belongs to.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class StateMsg:
+    """A UAV's own state for its followers and monitors (key ``uav/<id>/state``)."""
+
+    uav: int  # sender id
+    seq: int  # tick
+    t_s: float  # simulated time of the state, s
+    x_m: float
+    y_m: float
+    psi_rad: float
+    a_m: float  # absolute lateral displacement A (Section 4.3), m
+    mode: int  # Mode
+    stale: tuple[int, ...] = ()  # ids of leaders whose newest state is older than the limit
+    wall_ns: int = 0  # sender's wall clock at publish, ns (latency measurement only)
+
+
+@dataclass(frozen=True)
+class CommandMsg:
+    """Body-frame command of one UAV to the world (key ``uav/<id>/cmd``)."""
+
+    uav: int
+    seq: int
+    t_s: float
+    vx_mps: float
+    vy_mps: float
+    w_radps: float
+
+
+@dataclass(frozen=True)
+class PoseMsg:
+    """The world's truth of one UAV, sent to that UAV (key ``uav/<id>/pose``)."""
+
+    uav: int
+    seq: int
+    t_s: float
+    x_m: float
+    y_m: float
+    psi_rad: float
+
+
+@dataclass(frozen=True)
+class ObstaclesMsg:
+    """Obstacles sensed by one UAV at a tick (key ``uav/<id>/obstacles``).
+
+    Each obstacle is ``{"id", "shape": "circle"|"rect", "center": [x, y] m,
+    "radius_m"}`` or ``{..., "size": [w, h] m, "angle_rad"}``.
+    """
+
+    uav: int
+    seq: int
+    t_s: float
+    obstacles: tuple[dict, ...] = field(default_factory=tuple)
+
+
+@dataclass(frozen=True)
+class TickMsg:
+    """World tick broadcast (key ``world/tick``): the time and the agents known lost."""
+
+    seq: int
+    t_s: float
+    lost: tuple[int, ...] = ()
+    done: bool = False
+
+
+@dataclass(frozen=True)
+class CommandReport(CommandMsg):
+    """A command (key ``uav/<id>/cmd``) plus what the agent computed with it, which the
+    world records exactly as the in-process engine does (timeseries ``mode``, ``a_m``,
+    ``target_*``)."""
+
+    mode: int  # Mode the agent was in at this tick
+    a_m: float  # absolute lateral displacement A, m
+    target_x_m: float  # target p* the agent steers to, m
+    target_y_m: float
+
+
+@dataclass(frozen=True)
+class WorldPose(PoseMsg):
+    """The world's truth of one UAV (key ``uav/<id>/pose``) and the seq of the obstacles
+    message in force for it: obstacles are sent only when the sensed set changes."""
+
+    obstacles_seq: int  # seq of the ObstaclesMsg that holds what this UAV senses now
+
+
+@dataclass(frozen=True)
+class AgentReport:
+    """An agent's end-of-run statistics (key ``uav/<id>/report``), sent on the last tick."""
+
+    uav: int
+    steps: int  # control steps run
+    deadline_misses: int  # realtime: steps that ended after their control period
+    step_p99_ms: float  # 99th percentile of the step's own compute time, ms
+    cpu_s: float  # process CPU time (user + system), s, start-up included
+    rss_mb: float  # resident set size at the end, MiB
+    rejected: int  # messages this agent dropped as invalid
+    loop_s: float  # wall time from its first control step to its last, s
+    loop_cpu_s: float  # CPU time over that span, s (steady state: loop_cpu_s / loop_s)
+    latency_us: tuple[float, ...] = ()  # sample of leader-state latencies publish->event loop, us
+    rx_latency_us: tuple[float, ...] = ()  # the same samples publish->process (zenoh callback)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """The world's reply on the queryable ``world/config``: everything an agent needs."""
+
+    run: str  # run id (the ``<run>`` of every key)
+    engine: str  # "lockstep" | "realtime"
+    scenario: dict[str, Any]  # Scenario.to_toml_dict() (formation resolved below)
+    source: str  # where the scenario came from (for messages)
+    formation: dict[str, Any]  # Formation.to_toml_dict()
+    ids: tuple[int, ...]  # UAV ids in formation order

@@ -1,0 +1,205 @@
+"""The world process: the zenoh/asyncio shell around :class:`world.node.WorldNode`.
+
+It opens one client session, answers the run's config on ``world/config``, feeds the
+node every sample under ``swarm/<run>/**`` (decoded by :mod:`swarm.wire.codec`; an
+invalid one is counted, never raised) and every liveliness change of the agents,
+performs what :meth:`~world.node.WorldNode.poll` returns (publishing, the launcher's
+queries) and wakes the node at its :meth:`~world.node.WorldNode.timer`. At the end it
+writes the run directory in the in-process format, plus ``lost``,
+``rejected_messages`` and ``runtime``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import resource
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from swarm.core.config import Scenario
+from swarm.core.enums import Engine
+from swarm.core.errors import DecodeError, RuntimeFailure
+from swarm.core.messages import ObstaclesMsg, TickMsg, WorldPose
+from swarm.output.rundir import write_run_dir
+from swarm.runtime.lifecycle import die_with_parent, until_signal
+from swarm.wire import codec
+from swarm.wire.transport import Keys, Mesh, get_blocking
+from world.node import AskLauncher, CollectCounters, Send, WorldNode
+from world.result import RunResult
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class WorldOptions:
+    engine: Engine
+    run: str
+    connect: Sequence[str]
+    out: Path | None = None
+    argv: list[str] = field(default_factory=list)
+    figures: bool = True
+    record: bool = True
+    timeout_s: float = 60.0  # start-up: every agent's token within this
+
+
+class WorldShell:
+    """Zenoh around a :class:`WorldNode`: decode, feed, wake, perform."""
+
+    def __init__(self, s: Scenario, opts: WorldOptions, mesh: Mesh) -> None:
+        self.loop = asyncio.get_running_loop()
+        self.mesh = mesh
+        self.keys = mesh.keys
+        self.node = WorldNode(s, s.flight_formation, opts.run, opts.engine, timeout_s=opts.timeout_s,
+                              record=True)
+        lockstep = opts.engine is Engine.LOCKSTEP
+        ids = self.node.ids
+        # lockstep: nothing may be lost; realtime: poses drop under congestion (newest wins),
+        # obstacle sets (sent on change) and ticks never do
+        self._pub_pose = {u: mesh.publisher(self.keys.pose(u), reliable=lockstep) for u in ids}
+        self._pub_obs = {u: mesh.publisher(self.keys.obstacles(u), reliable=True) for u in ids}
+        self._pub_tick = mesh.publisher(self.keys.tick, reliable=True)
+        self._wake: asyncio.Future[None] | None = None
+        self._bg: set[asyncio.Task[Any]] = set()
+
+    # ---- handlers (event loop thread)
+    def _poke(self, wake: bool) -> None:
+        if wake and self._wake is not None and not self._wake.done():
+            self._wake.set_result(None)
+
+    def on_data(self, key: str, payload: bytes) -> None:
+        node = self.node
+        try:
+            kind, _, msg = codec.decode_keyed(self.keys.parse(key), key, payload, node.index)
+        except DecodeError as e:
+            node.on_reject(e.kind, str(e))
+            return
+        self._poke(node.on_message(kind, msg, now=self.loop.time()))
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        self._poke(self.node.on_alive(self.keys.parse_alive(key), alive, now=self.loop.time()))
+
+    def on_query(self, query: Any, _: None) -> None:
+        try:
+            query.reply(self.keys.config, codec.encode(self.node.config_reply()))
+        finally:
+            query.drop()
+
+    # ---- actions
+    def _perform(self, a: Send | AskLauncher | CollectCounters) -> None:
+        if isinstance(a, Send):
+            m = a.msg
+            if isinstance(m, WorldPose):
+                self._pub_pose[m.uav].put(codec.encode(m))
+            elif isinstance(m, ObstaclesMsg):
+                self._pub_obs[m.uav].put(codec.encode(m))
+            else:
+                assert isinstance(m, TickMsg)
+                self._pub_tick.put(codec.encode(m))
+        elif isinstance(a, AskLauncher):
+            self._background(self._ask_launcher(a))
+        else:
+            self._background(self._collect(a))
+
+    def _background(self, coro: Any) -> None:
+        task = self.loop.create_task(coro)
+        self._bg.add(task)
+        task.add_done_callback(self._bg.discard)
+
+    async def _ask_launcher(self, a: AskLauncher) -> None:
+        replies = await asyncio.to_thread(get_blocking, self.mesh.session,
+                                          self.keys.launcher(a.op, a.uav), a.timeout_s)
+        self._poke(self.node.on_launcher_reply(a.op, a.uav, replies == [b"ok"],
+                                               now=self.loop.time()))
+
+    async def _collect(self, a: CollectCounters) -> None:
+        """Every live agent's fault-layer link counters (the layer sits in the agents, on
+        receive), fetched before ``done`` while they are all still up."""
+        replies = await asyncio.to_thread(get_blocking, self.mesh.session,
+                                          self.keys.agent_faults("*"), a.timeout_s)
+        now = self.loop.time()
+        for p in replies:
+            self.node.on_fault_counters(codec.decode_fault_counters(p), now=now)
+        self._poke(self.node.counters_collected(now=now))
+
+    # ---- the loop
+    async def run(self) -> RunResult:
+        node, loop = self.node, self.loop
+        log.info("world up: run %s, %s, %d UAVs, %d ticks", node.run, node.engine, len(node.ids),
+                 node.sim.n_ticks)
+        w0: float | None = None
+        while True:
+            self._wake = loop.create_future()
+            for a in node.poll(loop.time()):
+                self._perform(a)
+            if w0 is None and node.ticking:
+                w0 = time.perf_counter()
+            if node.finished:
+                break
+            t = node.timer()
+            if t == -math.inf:  # more to do at once: let the loop run (signals, inbox), then go on
+                await asyncio.sleep(0)
+                continue
+            timer = loop.call_at(t, self._poke, True) if t is not None else None
+            try:
+                await self._wake
+            finally:
+                if timer is not None:
+                    timer.cancel()
+        node.check()
+        wall = time.perf_counter() - (w0 if w0 is not None else time.perf_counter())
+        log.info("%d ticks in %.2f s wall (%.1fx real time)", node.k, wall,
+                 node.k * node.sim.dt / max(wall, 1e-9))
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        return node.result({"wall_s": round(wall, 3),
+                            "world_cpu_s": round(ru.ru_utime + ru.ru_stime, 3)})
+
+
+async def _run(s: Scenario, opts: WorldOptions) -> RunResult:
+    loop = asyncio.get_running_loop()
+    keys = Keys(opts.run)
+    mesh = Mesh.open(keys, loop, connect=opts.connect, connect_timeout_ms=int(opts.timeout_s * 1000))
+    try:
+        shell = WorldShell(s, opts, mesh)
+        mesh.subscribe(keys.all, shell.on_data, remote_only=True)
+        mesh.watch_liveliness(f"{keys.prefix}/alive/uav/*", shell.on_alive)
+        mesh.queryable(keys.config, shell.on_query)
+        mesh.token(keys.alive_world)
+        return await shell.run()
+    finally:
+        mesh.close()
+
+
+def write_result(r: RunResult, opts: WorldOptions) -> Path | None:
+    if opts.out is None:
+        return None
+    from swarm.output.recording import rrd_writer  # rerun: loaded only to write the run
+
+    writers = [rrd_writer()] if opts.record else []
+    return write_run_dir(r, opts.out, opts.argv, figures=opts.figures, writers=writers)
+
+
+async def _amain(s: Scenario, opts: WorldOptions) -> int:
+    r, sig = await until_signal(_run(s, opts))
+    if sig:
+        log.info("stopped by signal %d: no run directory written", sig)
+        return 128 + sig
+    assert r is not None
+    out = await asyncio.to_thread(write_result, r, opts)
+    if out is not None:
+        log.info("run directory written: %s", out)
+    return 0
+
+
+def run_world(s: Scenario, opts: WorldOptions) -> int:
+    """Run the world to the end of the scenario; the exit status."""
+    die_with_parent()
+    try:
+        return asyncio.run(_amain(s, opts))
+    except (RuntimeFailure, ConnectionError) as e:
+        log.error("%s", e)
+        return 1

@@ -1,0 +1,263 @@
+"""Whole runs in memory: the real world core (world.node.WorldNode) and real agent cores
+(swarm.runtime.agent_node.AgentNode) wired by a fake bus, no zenoh, no processes.
+
+Every message crosses the codec (bytes on the "wire") as in the shells. Agents step in a
+random order whenever they are ready, and each agent's state reaches its followers at once,
+often before they have stepped the same tick: the result must still equal the in-process
+engine's exactly, whatever the order.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+
+from swarm.core.config import Scenario, load_scenario
+from swarm.core.enums import Engine
+from swarm.core.messages import AgentReport, ObstaclesMsg, TickMsg, WorldPose
+from swarm.engines.inproc import run_inprocess
+from swarm.runtime.agent_node import AgentNode, node_from_config
+from swarm.wire import codec
+from world.node import RESEND_S, AskLauncher, CollectCounters, Send, WorldNode
+
+COLUMNS = ("x", "y", "psi", "mode", "target", "a_m", "cmd", "clearance", "slot")
+
+
+@dataclass
+class FakeBus:
+    """The mesh of one lockstep run, in memory, on a fake clock (s)."""
+
+    s: Scenario
+    seed: int = 0
+    drop_cmd_of: set[int] = field(default_factory=set)  # agents whose commands are never sent
+    now: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.f = self.s.flight_formation
+        self.world = WorldNode(self.s, self.f, "mem", Engine.LOCKSTEP, timeout_s=30.0)
+        # what an agent gets from the world's queryable
+        self.cfg = codec.decode("config", codec.encode(self.world.config_reply()))
+        self.nodes: dict[int, AgentNode] = {}
+        self.followers = {u: [v for v in self.f.ids if u in self.f.leaders[self.f.index(v)]]
+                          for u in self.f.ids}
+        self.rnd = random.Random(self.seed)
+        self.sent: list[Any] = []  # every message the world sent, decoded
+        self.launcher: list[tuple[str, int]] = []
+        for uid in self.f.ids:
+            self.start_agent(uid)
+
+    def start_agent(self, uid: int) -> None:
+        self.nodes[uid] = node_from_config(self.cfg, uid)
+        self.world.on_alive(uid, True, now=self.now)
+
+    def lose(self, uid: int) -> None:
+        """The process of ``uid`` dies (its liveliness token goes away)."""
+        self.nodes.pop(uid, None)
+        self.world.on_alive(uid, False, now=self.now)
+
+    # ---- the wire
+    def _world_sends(self, msg: ObstaclesMsg | WorldPose | TickMsg) -> None:
+        kind = codec.kind_of(msg)
+        payload = codec.encode(msg)
+        self.sent.append(codec.decode(kind, payload))
+        targets = list(self.nodes) if kind == "tick" else [msg.uav]  # type: ignore[union-attr]
+        for uid in targets:
+            node = self.nodes.get(uid)
+            if node is None:
+                continue
+            m = codec.decode(kind, payload, sender=None if kind == "tick" else uid)
+            if kind == "tick":
+                if uid in m.lost and node.steps == 0:  # a restarted process, not taken back yet
+                    node.on_tick(m)
+                    node.skip_to(m.seq + 1)
+                    continue
+                node.on_tick(m)
+            elif kind == "pose":
+                node.on_pose(m)
+            else:
+                node.on_obstacles(m)
+
+    def _agents_step(self) -> None:
+        stepped = True
+        while stepped:
+            ready = [u for u, n in self.nodes.items() if n.lockstep_ready()]
+            stepped = bool(ready)
+            if ready:
+                uid = self.rnd.choice(ready)
+                out = self.nodes[uid].step_lockstep()
+                payload = codec.encode(out.state)
+                for v in self.followers[uid]:
+                    if v in self.nodes:
+                        msg = codec.decode("state", payload, sender=uid)
+                        self.nodes[v].on_leader_state(msg, payload, now=msg.t_s)
+                self.world.on_message("state", codec.decode("state", payload, sender=uid), now=self.now)
+                if uid not in self.drop_cmd_of:
+                    cmd = codec.decode("cmd", codec.encode(out.cmd), sender=uid)
+                    self.world.on_message("cmd", cmd, now=self.now)
+
+    def _perform(self, a: Send | AskLauncher | CollectCounters) -> None:
+        w = self.world
+        if isinstance(a, Send):
+            self._world_sends(a.msg)
+        elif isinstance(a, AskLauncher):
+            self.launcher.append((a.op, a.uav))
+            self.nodes.pop(a.uav, None)  # the launcher's SIGKILL
+            if a.op == "restart":
+                self.start_agent(a.uav)
+            else:
+                w.on_launcher_reply("kill", a.uav, True, now=self.now)
+        else:
+            for n in self.nodes.values():
+                w.on_fault_counters(codec.decode_fault_counters(
+                    codec.encode_fault_counters(n.uav, n.link.counters())), now=self.now)
+            w.counters_collected(now=self.now)
+
+    def fly(self, lose_at: dict[int, int] | None = None) -> WorldNode:
+        """Run to the end; ``lose_at``: uav -> the tick at which its process dies."""
+        lose_at = dict(lose_at or {})
+        w = self.world
+        while not w.finished:
+            actions = w.poll(self.now)
+            for a in actions:
+                self._perform(a)
+            sent = max((m.seq for m in self.sent if isinstance(m, TickMsg)), default=-1)
+            for uid, k in list(lose_at.items()):  # dies once tick k is out, before stepping it
+                if sent >= k and uid in self.nodes:
+                    self.lose(uid)
+                    del lose_at[uid]
+            self._agents_step()
+            if any(n.done for n in self.nodes.values()):
+                for n in list(self.nodes.values()):
+                    w.on_message("report", AgentReport(n.uav, n.steps, 0, 0.0, 0.0, 0.0, n.rejected, 0.0, 0.0),
+                                 now=self.now)
+                self.nodes.clear()
+            if not actions and not w.finished:
+                t = w.timer()
+                assert t is not None, "the world waits for nothing"
+                self.now = max(self.now, t)
+        w.check()
+        return w
+
+
+def same_as_inprocess(s: Scenario, w: WorldNode) -> Any:
+    ref = run_inprocess(s).recorder
+    rec = w.sim.recorder
+    assert rec is not None and rec.n_ticks == ref.n_ticks > 0
+    for col in COLUMNS:
+        np.testing.assert_array_equal(getattr(rec, col), getattr(ref, col), err_msg=col)
+    return ref
+
+
+@pytest.mark.parametrize("name", ["v-straight", "hex-straight"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_in_memory_lockstep_equals_inprocess(name: str, seed: int) -> None:
+    s = load_scenario(name, ["duration_s=16.0"])
+    w = FakeBus(s, seed).fly()
+    same_as_inprocess(s, w)
+    assert w.resends == 0 and not w.ledger.lost
+
+
+FAULTS = ("faults.delay_ms=60", "faults.jitter_ms=30", "faults.loss=0.1",
+          "faults.duplicate=0.1", "faults.reorder=0.1", "faults.corrupt=0.15",
+          "faults.noise_pos_m=0.05", "faults.compensation=true")
+
+
+@pytest.mark.parametrize("name", ["v-straight", "hex-straight"])
+def test_in_memory_lockstep_with_faults_equals_inprocess(name: str) -> None:
+    """The fault layer in each agent's seam gives what the in-process fault bus gives, and
+    the world's ledger the same fault metrics."""
+    s = load_scenario(name, ["duration_s=10.0", *FAULTS])
+    bus = FakeBus(s, 3)
+    nodes = dict(bus.nodes)
+    w = bus.fly()
+    same_as_inprocess(s, w)
+    assert sum(n.rejected for n in nodes.values()) > 0
+    mine = w.ledger.extra(s.dt_s, w.sim.n_ticks, faulted=True)
+    ref = run_inprocess(s).extra
+    for key in ("faults", "lost_messages", "stale_fraction", "stale_time_s", "events"):
+        assert mine[key] == ref[key], key
+
+
+def test_in_memory_kill_and_restart_equals_inprocess() -> None:
+    """[[faults.process]]: the world kills 2 at 10 s through the launcher and restarts it at
+    15 s: the same run as in-process, the dead UAV's record included."""
+    s = load_scenario("v-straight", ["duration_s=25.0",
+                                     "faults.process=[{uav=2, kill_at_s=10.0, restart_at_s=15.0}]"])
+    bus = FakeBus(s, 5)
+    w = bus.fly()
+    assert bus.launcher == [("kill", 2), ("restart", 2)]
+    same_as_inprocess(s, w)
+    assert [e["text"] for e in w.ledger.events] == [
+        "uav 2: agent killed", "uav 4: leader link stale", "uav 2: agent restarted",
+        "uav 4: leader link fresh again"]  # 4 follows 2
+
+
+def test_lost_leader_does_not_block_followers() -> None:
+    """V: 3 leads 5. 3's process dies at tick 100: the world repeats the tick with 3 lost
+    and 5 keeps stepping on 3's last state."""
+    s = load_scenario("v-straight", ["duration_s=4.0"])
+    bus = FakeBus(s, 0)
+    five = bus.nodes[5]
+    w = bus.fly(lose_at={3: 100})
+    assert five.steps == 200
+    assert five.batch.leaders.seq[0, 0] == 99  # the last state of 3 it got
+    assert [d["uav"] for d in w.ledger.lost_log] == [3]
+    assert w.sim.recorder is not None and (w.sim.recorder.cmd[101:, 2] == 0.0).all()  # 3 hovers
+    ticks = [m for m in bus.sent if isinstance(m, TickMsg) and m.seq == 100]
+    assert [t.lost for t in ticks] == [(), (3,)]  # tick 100 again, naming 3 lost
+
+
+def test_a_silent_agent_gets_the_tick_again_then_the_run_goes_on() -> None:
+    s = load_scenario("v-straight", ["duration_s=0.1"])
+    bus = FakeBus(s, 0, drop_cmd_of={4})
+    w = bus.world
+    bus.now = 0.0
+    for a in w.poll(bus.now):
+        bus._perform(a)
+    bus._agents_step()
+    assert w.pending == {4} and w.timer() == pytest.approx(RESEND_S)
+    bus.now = RESEND_S
+    repeat = w.poll(bus.now)
+    assert w.resends == 1
+    assert [type(a.msg).__name__ for a in repeat] == ["ObstaclesMsg", "WorldPose", "TickMsg"]
+    assert all(getattr(a.msg, "uav", 4) == 4 for a in repeat)  # only for the one that is late
+    bus.lose(4)  # it never answers: its process dies
+    assert w.poll(bus.now) and w.k == 1  # tick 0 recorded without it
+
+
+def test_start_up_times_out_naming_the_missing_agents() -> None:
+    s = load_scenario("v-straight")
+    f = s.flight_formation
+    w = WorldNode(s, f, "mem", Engine.LOCKSTEP, timeout_s=5.0)
+    for uid in (1, 2, 3):
+        w.on_alive(uid, True, now=0.0)
+    assert w.poll(0.0) == [] and w.timer() == 5.0 and not w.finished
+    w.poll(5.0)
+    assert w.finished and w.failure is not None and "[4, 5]" in w.failure
+    with pytest.raises(Exception, match=r"agents \[4, 5\] did not come up"):
+        w.check()
+
+
+def test_realtime_ticks_on_the_shell_clock() -> None:
+    s = load_scenario("v-straight", ["duration_s=1.0"])
+    f = s.flight_formation
+    w = WorldNode(s, f, "mem", Engine.REALTIME, timeout_s=5.0)
+    for uid in f.ids:
+        w.on_alive(uid, True, now=100.0)
+    first = w.poll(100.0)  # all up at 100 s: tick 0 at once
+    assert isinstance(first[-1].msg, TickMsg) and first[-1].msg.seq == 0 and w.k == 1
+    assert w.timer() == -math.inf  # a tick ended: poll again once the shell's loop has run
+    assert w.poll(100.0) == []  # tick 1 is not due yet
+    assert w.timer() == pytest.approx(100.0 + s.dt_s)
+    assert w.poll(100.0 + 0.5 * s.dt_s) == []
+    # a slow shell: ticks 1 and 2 more than a period late, sent back to back, then tick 3
+    late = w.poll(100.0 + 3.5 * s.dt_s)
+    while w.timer() == -math.inf:  # one tick per poll: the shell's loop runs in between
+        late += w.poll(100.0 + 3.5 * s.dt_s)
+    assert [a.msg.seq for a in late if isinstance(a.msg, TickMsg)] == [1, 2, 3]
+    assert w.late_ticks == 2 and w.max_behind_s == pytest.approx(2.5 * s.dt_s)

@@ -1,0 +1,93 @@
+"""The per-tick recording of a run (:class:`Recorder`) and the nominal slots it holds.
+
+Every engine records the same arrays (K ticks x N UAVs); :mod:`world.metrics` computes
+``metrics.json`` from them and :mod:`swarm.output` writes them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarm.core.geometry import Array
+
+
+@dataclass
+class Recorder:
+    """Preallocated per-tick arrays (K, N) of a run."""
+
+    n_ticks: int
+    n: int
+    dt_s: float
+    t: Array = field(init=False)
+    x: Array = field(init=False)
+    y: Array = field(init=False)
+    psi: Array = field(init=False)
+    mode: np.ndarray = field(init=False)
+    slot: Array = field(init=False)
+    target: Array = field(init=False)
+    a_m: Array = field(init=False)
+    clearance: Array = field(init=False)
+    cmd: Array = field(init=False)
+    age: Array = field(init=False)
+    k: int = 0
+
+    def __post_init__(self) -> None:
+        # np.full writes every page now: touching fresh pages one tick at a time costs
+        # several times more (one page fault per 4 KiB row piece)
+        K, N = self.n_ticks, self.n
+        self.t = np.full(K, 0.0)
+        self.x = np.full((K, N), 0.0)
+        self.y = np.full((K, N), 0.0)
+        self.psi = np.full((K, N), 0.0)
+        self.mode = np.full((K, N), 0, dtype=np.int8)
+        self.slot = np.full((K, N, 2), 0.0)
+        self.target = np.full((K, N, 2), 0.0)
+        self.a_m = np.full((K, N), 0.0)
+        self.clearance = np.full((K, N), np.inf)
+        self.cmd = np.full((K, N, 3), 0.0)
+        self.age = np.full((K, N), 0.0)
+
+    def record(self, t: float, p: Array, psi: Array, mode: np.ndarray, slot: Array, target: Array,
+               a_m: Array, clearance_min: Array | None, cmd: Array, age: Array | None = None) -> None:
+        k = self.k
+        self.t[k] = t
+        self.x[k] = p[:, 0]
+        self.y[k] = p[:, 1]
+        self.psi[k] = psi
+        self.mode[k] = mode
+        self.slot[k] = slot
+        self.target[k] = target
+        self.a_m[k] = a_m
+        if clearance_min is not None:
+            self.clearance[k] = clearance_min
+        self.cmd[k] = cmd
+        if age is not None:
+            self.age[k] = age
+        self.k = k + 1
+
+    def trim(self) -> None:
+        """Drop unrecorded ticks (a run that ended early)."""
+        k = self.k
+        for name in ("t", "x", "y", "psi", "mode", "slot", "target", "a_m", "clearance", "cmd", "age"):
+            setattr(self, name, getattr(self, name)[:k])
+        self.n_ticks = k
+
+    @property
+    def deviation(self) -> Array:
+        return np.hypot(self.x - self.slot[..., 0], self.y - self.slot[..., 1])
+
+    @property
+    def tracking_error(self) -> Array:
+        return np.hypot(self.x - self.target[..., 0], self.y - self.target[..., 1])
+
+
+def nominal_slots(p_root: Array, psi_root: float, rel_slots: Array) -> Array:
+    """Slots (N, 2) composed from the root's true state through the nominal offsets."""
+    c, s = math.cos(psi_root), math.sin(psi_root)
+    out = np.empty_like(rel_slots)
+    out[:, 0] = p_root[0] + c * rel_slots[:, 0] - s * rel_slots[:, 1]
+    out[:, 1] = p_root[1] + s * rel_slots[:, 0] + c * rel_slots[:, 1]
+    return out
