@@ -9,9 +9,11 @@
    The sweep stops at the first N that fails (bounded in time).
 3. Lockstep wall time of hex-straight (40 s simulated) against real time.
 
-Prints a markdown table and writes bench/results/runtime.json.
+The latency and lockstep measurements repeat ``--reps`` times (median and range in
+the table); the sweep runs once. Prints a markdown table and writes
+bench/results/runtime.json.
 
-    PYTHONPATH=. python bench/bench_runtime.py [--quick] [--max-n 101]
+    PYTHONPATH=. python bench/bench_runtime.py [--quick] [--max-n 101] [--reps 3]
 """
 
 from __future__ import annotations
@@ -192,9 +194,9 @@ def wait_first_tick(endpoint: str, timeout_s: float = 120.0) -> None:
         s.close()
 
 
-def bench_latency(tmp: Path, duration_s: float) -> dict[str, Any]:
+def bench_latency(tmp: Path, duration_s: float, rep: int = 0) -> dict[str, Any]:
     """A realtime v-straight run and, through its router during the run, a bare pair."""
-    out = tmp / "latency"
+    out = tmp / f"latency-{rep}"
     cmd = [sys.executable, "-m", "swarm", "run", "v-straight", "--engine", "realtime", "--out",
            str(out), "--no-figures", "--no-record", "--quiet", "--set", f"duration_s={duration_s}"]
     p = subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -273,8 +275,8 @@ def bench_scale(tmp: Path, ns: list[int], duration_s: float) -> list[dict[str, A
     return rows
 
 
-def bench_lockstep(tmp: Path, scenario: str = "hex-straight") -> dict[str, Any]:
-    m, wall, procs = swarm_run(tmp / "lockstep", scenario, "lockstep")
+def bench_lockstep(tmp: Path, scenario: str = "hex-straight", rep: int = 0) -> dict[str, Any]:
+    m, wall, procs = swarm_run(tmp / f"lockstep-{rep}", scenario, "lockstep")
     rt = m["runtime"]
     sim = m["duration_s"]
     agents = [v for k, v in procs.items() if k.startswith("agent")]
@@ -293,6 +295,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="shorter runs, smaller sweep")
     ap.add_argument("--max-n", type=int, default=101, help="largest N of the sweep")
     ap.add_argument("--ns", type=str, default=None, help="comma-separated N to sweep")
+    ap.add_argument("--reps", type=int, default=3, help="repetitions of latency and lockstep")
     args = ap.parse_args()
     ns = ([int(x) for x in args.ns.split(",")] if args.ns else
           [n for n in (5, 11, 21, 31, 41, 61, 81, 101) if n <= args.max_n])
@@ -304,12 +307,16 @@ def main() -> int:
     }
     with tempfile.TemporaryDirectory(prefix="bench-runtime-") as d:
         tmp = Path(d)
-        print("latency ...", flush=True)
-        res["latency"] = bench_latency(tmp, 12.0 if args.quick else 20.0)
-        print(res["latency"], flush=True)
-        print("lockstep ...", flush=True)
-        res["lockstep"] = bench_lockstep(tmp)
-        print(res["lockstep"], flush=True)
+        res["latency_reps"], res["lockstep_reps"] = [], []
+        for r in range(args.reps):
+            print(f"latency {r + 1}/{args.reps} ...", flush=True)
+            res["latency_reps"].append(bench_latency(tmp, 12.0 if args.quick else 20.0, r))
+            print(res["latency_reps"][-1], flush=True)
+            print(f"lockstep {r + 1}/{args.reps} ...", flush=True)
+            res["lockstep_reps"].append(bench_lockstep(tmp, rep=r))
+            print(res["lockstep_reps"][-1], flush=True)
+        res["latency"] = medians(res["latency_reps"])
+        res["lockstep"] = medians(res["lockstep_reps"])
         print("scale sweep ...", flush=True)
         res["scale"] = bench_scale(tmp, ns, dur)
     res["host"]["load_avg_end"] = os.getloadavg()
@@ -321,6 +328,22 @@ def main() -> int:
     return 0
 
 
+def medians(reps: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per key, the median over the repetitions of a number (others from the first)."""
+    out = dict(reps[0])
+    for k, v in reps[0].items():
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            out[k] = statistics.median(r[k] for r in reps)
+    return out
+
+
+def rng(res: dict[str, Any], group: str, key: str, scale: float = 1.0, fmt: str = ".2f") -> str:
+    """``median (min-max)`` of ``key`` over the repetitions of ``group``."""
+    xs = [r[key] * scale for r in res[f"{group}_reps"]]
+    med = statistics.median(xs)
+    return f"{med:{fmt}} ({min(xs):{fmt}}-{max(xs):{fmt}})" if len(xs) > 1 else f"{med:{fmt}}"
+
+
 def print_table(res: dict[str, Any]) -> None:
     lat, ls = res["latency"], res["lockstep"]
     ratio50 = lat["ours_p50_us"] / lat["bare_oneway_p50_us"]
@@ -329,7 +352,8 @@ def print_table(res: dict[str, Any]) -> None:
     print("| measurement | result | goal |")
     print("| --- | --- | --- |")
     print(f"| leader-state latency p50 / p99 (realtime, publish -> follower's event loop) | "
-          f"{lat['ours_p50_us'] / 1e3:.3f} / {lat['ours_p99_us'] / 1e3:.3f} ms | p99 < 2 ms |")
+          f"{rng(res, 'latency', 'ours_p50_us', 1e-3, '.3f')} / "
+          f"{rng(res, 'latency', 'ours_p99_us', 1e-3, '.3f')} ms | p99 < 2 ms |")
     print(f"| the same, publish -> follower's process (zenoh callback, before the loop hop) | "
           f"{lat['ours_rx_p50_us'] / 1e3:.3f} / {lat['ours_rx_p99_us'] / 1e3:.3f} ms | |")
     print(f"| bare zenoh-python one-way p50 / p99 (same router, same time) | "
@@ -350,7 +374,7 @@ def print_table(res: dict[str, Any]) -> None:
         else:
             print(f"| N = {r['n']} | failed | |")
     print(f"| lockstep {ls['scenario']} ({ls['sim_s']:g} s simulated) | "
-          f"{ls['tick_loop_wall_s']:.2f} s = {ls['x_real_time']:.1f}x real time "
+          f"{ls['tick_loop_wall_s']:.2f} s = {rng(res, 'lockstep', 'x_real_time', fmt='.1f')}x real time "
           f"({ls['tick_ms']:.2f} ms per tick; CPU: agents "
           f"{ls['agents_cpu_s']:.1f} s, world {ls['world_cpu_s']:.1f} s, router "
           f"{ls['router_cpu_s']:.1f} s) | >= 20x |")
