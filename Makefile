@@ -20,7 +20,8 @@ run: $(STAMP)
 	$(BIN)/swarm run $(SCENARIO)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -rfE -n $(JOBS) tests
+	$(BIN)/python -m pytest -q -rfE -n $(JOBS) -m "not solo" tests
+	$(BIN)/python -m pytest -q -rfE -m solo tests
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_engine.py

@@ -40,6 +40,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="start a Rerun monitor alongside (lockstep and realtime engines)")
     p.add_argument("--timeout-s", type=float, default=60.0, help="start-up timeout (multi-process)")
     p.add_argument("--quiet", action="store_true", help="print only the run directory")
+    p.add_argument("--insecure", action="store_true",
+                   help="multi-process: no credentials on the run's router (anyone on the host may "
+                   "join); by default it is secured with keys made for the run")
     p.set_defaults(func=cmd_run)
 
 
@@ -71,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
 def print_summary(doc: dict[str, Any], out: Path) -> None:
     conv = doc.get("convergence_time_s")
     flags = "" if doc.get("maintenance", True) else ", maintenance off"
-    print(f"{doc['scenario']} [{doc['engine']}{flags}] seed {doc['seed']}: "
+    v = doc.get("verdict") or {"status": "ok", "reasons": []}
+    print(f"{doc['scenario']} [{doc['engine']}{flags}] seed {doc['seed']}: {v['status']}, "
           f"converged {f'{conv:.2f} s' if conv is not None else 'never'}, "
           f"collisions {doc['collisions']}, min inter-UAV distance {doc['min_interagent_distance_m']:.2f} m")
     d_safe = doc.get("d_safe_m")
@@ -96,6 +100,8 @@ def print_summary(doc: dict[str, Any], out: Path) -> None:
     rej = doc.get("rejected_messages") or {}
     if any(rej.values()):
         print(f"rejected messages: {rej}")
+    for why in v["reasons"]:
+        print(f"{v['status']}: {why}")
     print(f"results: {out}")
 
 
@@ -118,13 +124,24 @@ def cmd_run(args: argparse.Namespace) -> int:
                   file=sys.stderr, flush=True)
 
     done = run(s, engine, out, argv=argv, figures=not args.no_figures, record=not args.no_record,
-               rerun=args.rerun, timeout_s=args.timeout_s, on_start=announce)
+               rerun=args.rerun, timeout_s=args.timeout_s, on_start=announce,
+               secure=not args.insecure)
     assert done.out is not None
     if args.quiet:
         print(done.out)
     else:
         print_summary(done.doc, done.out)
-    return 0
+    return verdict_status(done.doc)
+
+
+def verdict_status(doc: dict[str, Any]) -> int:
+    """Exit status of a finished run: 1 if its verdict is ``failed`` (reasons on stderr)."""
+    v = doc.get("verdict") or {}
+    if v.get("status") != "failed":
+        return 0
+    print(f"swarm: error: the run failed: {'; '.join(v.get('reasons', []))} (its run directory "
+          "is kept: metrics.json says what went wrong)", file=sys.stderr)
+    return 1
 
 
 def cmd_check(args: argparse.Namespace) -> int:

@@ -22,6 +22,7 @@ Experiment file::
 from __future__ import annotations
 
 import argparse
+import csv
 import hashlib
 import itertools
 import json
@@ -30,6 +31,7 @@ import os
 import signal
 import sys
 import tomllib
+from collections import Counter
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from importlib import resources
@@ -244,7 +246,14 @@ def cmd_experiment(args: argparse.Namespace) -> int:
           f"engine {exp.engine}, {args.jobs} jobs -> {out}", file=sys.stderr)
     path = run_experiment(exp, Path(out), jobs=args.jobs, progress=not args.no_progress,
                           figures=not args.no_figures)
-    print(f"results: {path}")
+    with open(path, newline="") as fh:
+        verdicts = Counter(r["verdict"] for r in csv.DictReader(fh))
+    print(f"results: {path} (verdicts: " + ", ".join(f"{verdicts[v]} {v}" for v in ("ok", "degraded", "failed")
+                                                    if verdicts[v]) + ")")
+    if verdicts["failed"]:  # the table is written, but some of its rows are not to be trusted
+        print(f"swarm: error: {verdicts['failed']} run(s) ended with the verdict failed (column verdict_reasons "
+              f"of {path})", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -33,11 +33,13 @@ class Outcome:
 
 def run(s: Scenario, engine: Engine, out: Path | None, *, argv: list[str] | None = None,
         figures: bool = True, record: bool = True, rerun: str | None = None,
-        timeout_s: float = 60.0, on_start: Callable[[], None] | None = None) -> Outcome:
+        timeout_s: float = 60.0, on_start: Callable[[], None] | None = None,
+        secure: bool = True) -> Outcome:
     """Fly ``s`` in ``engine`` and write its run directory at ``out`` (new or empty; it is
     checked before any work). ``out=None`` writes nothing (a sweep keeps the metrics only).
     ``rerun`` (spawn, serve, save) starts a live monitor beside a multi-process run;
-    ``on_start`` is called once the options are checked, as the run starts."""
+    ``on_start`` is called once the options are checked, as the run starts; ``secure``
+    (multi-process) protects the run's router with keys made for the run."""
     argv = list(argv or [])
     if rerun is not None and not engine.multiprocess:
         raise ConfigError("--rerun", "", "needs --engine lockstep or realtime (the in-process engine "
@@ -61,9 +63,9 @@ def run(s: Scenario, engine: Engine, out: Path | None, *, argv: list[str] | None
     if out is None:
         with tempfile.TemporaryDirectory() as td:
             doc = run_multiprocess(s, engine=engine, out=Path(td) / "run", argv=argv, figures=False,
-                                   record=False, rerun=rerun, timeout_s=timeout_s)
+                                   record=False, rerun=rerun, timeout_s=timeout_s, secure=secure)
         doc.pop("run_dir")
         return Outcome(doc, None)
     doc = run_multiprocess(s, engine=engine, out=Path(out), argv=argv, figures=figures, record=record,
-                           rerun=rerun, timeout_s=timeout_s)
+                           rerun=rerun, timeout_s=timeout_s, secure=secure)
     return Outcome(doc, Path(doc.pop("run_dir")))

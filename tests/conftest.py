@@ -22,6 +22,7 @@ import psutil
 import pytest
 
 from swarm.wire import codec
+from swarm.wire.keys import load_key
 from swarm.wire.transport import Keys, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,19 +73,49 @@ def stop(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> None:
             proc.wait()
 
 
+def start_router(tmp_path: Path, *security: str, listen: str = "tcp/127.0.0.1:0",
+                 name: str = "router") -> tuple[subprocess.Popen[bytes], str]:
+    """A ``swarm router`` on a free loopback port, ready: ``(process, endpoint)``."""
+    log = tmp_path / f"{name}.log"
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen(swarm_cmd("router", "--listen", listen, *security),
+                                stdout=subprocess.PIPE, stderr=fh, env=child_env())
+    line = read_line(proc, 30.0).split()
+    if not line or line[0] != "ready":
+        stop(proc)
+        pytest.fail(f"router not ready: {line} {log.read_text()}")
+    return proc, line[1]
+
+
 @pytest.fixture
 def router(tmp_path: Path) -> Iterator[str]:
-    """A ``swarm router`` on a free loopback port; yields its endpoint."""
-    log = open(tmp_path / "router.log", "wb")
-    proc = subprocess.Popen(swarm_cmd("router", "--listen", "tcp/127.0.0.1:0"),
-                            stdout=subprocess.PIPE, stderr=log, env=child_env())
+    """An insecure ``swarm router`` (anyone may join) on a free loopback port; yields its
+    endpoint."""
+    proc, ep = start_router(tmp_path, "--insecure")
     try:
-        line = read_line(proc, 30.0).split()
-        assert line and line[0] == "ready", (line, (tmp_path / "router.log").read_text())
-        yield line[1]
+        yield ep
     finally:
         stop(proc)
-        log.close()
+
+
+@pytest.fixture(scope="session")
+def v_keys(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A key set of formation ``v`` (``swarm keys``), any run id."""
+    d = tmp_path_factory.mktemp("keys") / "v"
+    p = subprocess.run(swarm_cmd("keys", str(d), "--formation", "v"), env=child_env(),
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    return d
+
+
+@pytest.fixture
+def secure_router(tmp_path: Path, v_keys: Path) -> Iterator[str]:
+    """A ``swarm router --secure`` with :func:`v_keys`; yields its endpoint."""
+    proc, ep = start_router(tmp_path, "--secure", str(v_keys))
+    try:
+        yield ep
+    finally:
+        stop(proc)
 
 
 def descendants() -> list[psutil.Process]:
@@ -125,9 +156,9 @@ def wait_for(pred, timeout_s: float, what: str) -> None:  # type: ignore[no-unty
 class TickWatch:
     """A zenoh client that follows a run's world ticks and liveliness tokens."""
 
-    def __init__(self, endpoint: str, run: str) -> None:
+    def __init__(self, endpoint: str, run: str, key: Path | None = None) -> None:
         self.keys = Keys(run)
-        self.session = open_session(connect=[endpoint])
+        self.session = open_session(connect=[endpoint], key=load_key(key) if key is not None else None)
         self.cond = threading.Condition()
         self.seq = -1
         self.alive: set[str] = set()
@@ -177,8 +208,8 @@ class TickWatch:
 def watch_factory() -> Iterator[Any]:
     made: list[TickWatch] = []
 
-    def make(endpoint: str, run: str) -> TickWatch:
-        w = TickWatch(endpoint, run)
+    def make(endpoint: str, run: str, key: Path | None = None) -> TickWatch:
+        w = TickWatch(endpoint, run, key)
         made.append(w)
         return w
 

@@ -167,7 +167,7 @@ SWEEP = [
     ("world-out", ["world", "straight-clear", *CONNECT, "--out", "{under-file}"], "{under-file}"),
     ("monitor-save-dir", ["monitor", *CONNECT, "--save", "{dir}"], "{dir}"),
     ("monitor-save-under-file", ["monitor", *CONNECT, "--save", "{under-file}"], "{under-file}"),
-    ("router-listen", ["router", "--listen", "tcp/127.0.0.1:70000"], "70000"),
+    ("router-listen", ["router", "--insecure", "--listen", "tcp/127.0.0.1:70000"], "70000"),
     ("agent-connect", ["agent", "--id", "2", "--connect", "127.0.0.1:7447"], "127.0.0.1:7447"),
 ]
 
@@ -285,3 +285,17 @@ def test_cli_module_entry_point_version() -> None:
     p = subprocess.run([sys.executable, "-m", "swarm", "--version"], env=child_env(),
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 0 and p.stdout.startswith("swarm ")
+
+
+@pytest.mark.timeout(120)
+def test_full_disk_in_a_lockstep_run_is_one_line(tiny_fs: Path, no_orphans: None) -> None:
+    """The world cannot write the run directory: one line from the launcher, exit 1,
+    nothing left on the disk, no process left running."""
+    out = tiny_fs / "run"
+    p = subprocess.run(swarm_cmd("run", "v-straight", "--engine", "lockstep", "--out", str(out)),
+                       env=child_env(), capture_output=True, text=True, timeout=110)
+    assert p.returncode == 1, p.stderr
+    assert "Traceback" not in p.stderr
+    err = p.stderr.strip().splitlines()[-1]
+    assert err.startswith(f"swarm: error: {out}: cannot write") and "No space left on device" in err, p.stderr
+    assert list(tiny_fs.iterdir()) == []

@@ -15,13 +15,14 @@ from swarm.core.errors import DecodeError
 from swarm.core.messages import AgentReport, CommandReport, ObstaclesMsg, RunConfig, StateMsg, TickMsg, WorldPose
 from swarm.wire import codec
 
-finite = st.floats(allow_nan=False, allow_infinity=False)
-uint = st.integers(min_value=0, max_value=2**63 - 1)
+finite = st.floats(min_value=-codec.MAX_ABS, max_value=codec.MAX_ABS)  # the legal floats
+uint = st.integers(min_value=0, max_value=codec.UINT_MAX)
+u63 = st.integers(min_value=0, max_value=codec.UINT63_MAX)
 ids = st.integers(min_value=0, max_value=10_000)
 modes = st.sampled_from([int(m) for m in Mode])
 
 states = st.builds(StateMsg, uav=ids, seq=uint, t_s=finite, x_m=finite, y_m=finite, psi_rad=finite,
-                   a_m=finite, mode=modes, stale=st.tuples(ids) | st.just(()), wall_ns=uint)
+                   a_m=finite, mode=modes, stale=st.tuples(ids) | st.just(()), wall_ns=u63)
 cmds = st.builds(CommandReport, uav=ids, seq=uint, t_s=finite, vx_mps=finite, vy_mps=finite,
                  w_radps=finite, mode=modes, a_m=finite, target_x_m=finite, target_y_m=finite)
 poses = st.builds(WorldPose, uav=ids, seq=uint, t_s=finite, x_m=finite, y_m=finite,
@@ -41,7 +42,8 @@ obstacles = st.builds(ObstaclesMsg, uav=ids, seq=uint, t_s=finite,
 reports = st.builds(AgentReport, uav=ids, steps=uint, deadline_misses=uint, step_p99_ms=finite,
                     cpu_s=finite, rss_mb=finite, rejected=uint, loop_s=finite, loop_cpu_s=finite,
                     latency_us=st.lists(finite, max_size=10).map(tuple),
-                    rx_latency_us=st.lists(finite, max_size=10).map(tuple))
+                    rx_latency_us=st.lists(finite, max_size=10).map(tuple), corrupted=uint,
+                    superseded=uint)
 
 
 @settings(max_examples=200, deadline=None)
@@ -107,6 +109,11 @@ def test_random_bytes_field_is_payload() -> None:
     assert _reject(msgpack.packb([1, 2, 3])).field == "payload"  # not a map
     assert _reject(codec.encode(STATE) + b"\x00").field == "payload"  # trailing bytes
     assert _reject(os.urandom(codec.MAX_PAYLOAD_BYTES + 1)).field == "payload"
+    # each kind's byte cap, before unpacking: a 1 MB state is refused unread
+    big = _wire(stale=list(range(2000)))
+    assert len(big) > codec.MAX_BYTES["state"]
+    e = _reject(big)
+    assert e.field == "payload" and "more than the 2048 of a state" in str(e)
 
 
 @pytest.mark.parametrize(("changes", "field"), [
@@ -119,7 +126,14 @@ def test_random_bytes_field_is_payload() -> None:
     ({"mode": 9}, "mode"),  # not a Mode
     ({"stale": [1, "2"]}, "stale[1]"),
     ({"stale": 3}, "stale"),
-    ({"wall_ns": b"\x00"}, "wall_ns"),  # bin
+    ({"wall_ns": b"\x00"}, "payload"),  # bin: refused while unpacking (no field takes bytes)
+    ({"seq": 2**31}, "seq"),  # every integer is bounded: no receiver's int64 array overflows
+    ({"seq": 2**64 - 1}, "seq"),  # a valid msgpack uint64
+    ({"uav": 2**63}, "uav"),
+    ({"wall_ns": 2**63}, "wall_ns"),
+    ({"x_m": 1e10}, "x_m"),  # every float is bounded in magnitude
+    ({"psi_rad": -1e300}, "psi_rad"),
+    ({"a_m": 10**12}, "a_m"),  # an integer for a float, bounded too
     ({"kind": "cmd"}, "kind"),  # a map of another kind
     ({"kind": _DROP}, "kind"),
 ])
@@ -158,7 +172,7 @@ def test_wrong_sender_id_rejected() -> None:
     codec.decode("cmd", codec.encode(cmd), sender=5)  # the right one passes
 
 
-@pytest.mark.parametrize("v", [0, 2, 99, _DROP, "1", 1.0])
+@pytest.mark.parametrize("v", [0, 1, 3, 99, _DROP, "2", 2.0])  # this is version 2
 def test_wrong_version_rejected(v: object) -> None:
     assert _reject(_wire(v=v)).field == "v"
 
@@ -179,7 +193,7 @@ def test_bad_obstacle_rejected(obstacle: dict[str, object], field: str) -> None:
 
 
 def test_ext_types_and_bad_utf8_rejected() -> None:
-    assert _reject(_wire(x_m=msgpack.ExtType(5, b"xx"))).field == "x_m"
+    assert _reject(_wire(x_m=msgpack.ExtType(5, b"xx"))).field == "payload"  # refused unpacking
     raw = bytearray(_wire())
     i = raw.find(b"state")
     raw[i] = 0xFF  # the kind string is no longer UTF-8

@@ -90,7 +90,10 @@ def test_interrupted_sweep_resumes_and_skips_finished(tmp_path):
     assert f"{len(done)} of 12 runs already finished" in p2.stderr
     for name, mt in done.items():
         assert (runs / name).stat().st_mtime_ns == mt  # finished runs were not redone
-    assert len(read_rows(out / "results.csv")) == 12
+    rows = read_rows(out / "results.csv")
+    assert len(rows) == 12
+    assert {r["verdict"] for r in rows} == {"ok"} and {r["verdict_reasons"] for r in rows} == {""}
+    assert "(verdicts: 12 ok)" in p2.stdout
 
 
 def _median_by(rows, key, metric):

@@ -57,9 +57,10 @@ def metrics(out: Path) -> dict[str, Any]:
 
 
 def find_agent(launcher: subprocess.Popen[str], uav: int, timeout_s: float = 60.0
-               ) -> tuple[psutil.Process, str, str]:
-    """The agent process of ``uav`` under ``launcher``, with its endpoint and run id.
-    (Polls the process table: the only view a test has of another program's children.)"""
+               ) -> tuple[psutil.Process, str, str, Path | None]:
+    """The agent process of ``uav`` under ``launcher``, with its endpoint, run id and the
+    run's monitor key (None for an ``--insecure`` run). (Polls the process table: the only
+    view a test has of another program's children.)"""
     deadline = timeout_s
     waited = 0.0
     while True:
@@ -69,7 +70,8 @@ def find_agent(launcher: subprocess.Popen[str], uav: int, timeout_s: float = 60.
             except psutil.NoSuchProcess:
                 continue
             if "agent" in cl and "--id" in cl and cl[cl.index("--id") + 1] == str(uav):
-                return p, cl[cl.index("--connect") + 1], cl[cl.index("--run") + 1]
+                key = Path(cl[cl.index("--key") + 1]).parent / "monitor.json5" if "--key" in cl else None
+                return p, cl[cl.index("--connect") + 1], cl[cl.index("--run") + 1], key
         assert launcher.poll() is None, launcher.communicate()
         if waited > deadline:
             raise TimeoutError(f"no agent {uav} under the launcher")
@@ -129,8 +131,10 @@ def test_lockstep_with_link_faults_equals_inprocess(tmp_path: Path, no_orphans: 
     assert res.returncode == 0, res.stderr
     assert_same_timeseries(ref, out / "timeseries.csv")
     m = metrics(out)
-    rejected = sum(a["rejected"] for a in m["runtime"]["agents"].values())
-    assert rejected > 0  # corrupted copies were dropped by the agents
+    corrupted = sum(a["corrupted"] for a in m["runtime"]["agents"].values())
+    assert corrupted > 0  # corrupted copies were dropped by the agents
+    assert not any(a["rejected"] for a in m["runtime"]["agents"].values())  # none came from the mesh
+    assert m["verdict"] == {"status": "ok", "reasons": []}  # the faults were asked for
     ref_extra = run_inprocess(load_scenario("v-straight", sets)).extra
     for k in ("events", "faults", "lost_messages", "stale_fraction", "stale_time_s"):
         assert m[k] == ref_extra[k], k
@@ -178,8 +182,8 @@ def test_kill_follower(engine: str, tmp_path: Path, watch_factory: Any, no_orpha
     out = tmp_path / "run"
     launcher = start_run(out, "v-straight", "--engine", engine, "--set", f"duration_s={dur}")
     try:
-        victim, endpoint, run = find_agent(launcher, 3)
-        watch = watch_factory(endpoint, run)
+        victim, endpoint, run, key = find_agent(launcher, 3)
+        watch = watch_factory(endpoint, run, key)
         watch.wait_tick(250)  # t = 5 s
         os.kill(victim.pid, signal.SIGKILL)
         stdout, stderr = launcher.communicate(timeout=90)
@@ -230,11 +234,12 @@ def rogue_payloads(uav: int, kind: str) -> list[bytes]:
 def test_rogue_publisher_is_dropped_and_counted(tmp_path: Path, watch_factory: Any,
                                                 no_orphans: None) -> None:
     out = tmp_path / "run"
-    launcher = start_run(out, "v-straight", "--engine", "lockstep")
+    launcher = start_run(out, "v-straight", "--engine", "lockstep", "--insecure")  # anyone may publish
     try:
-        _, endpoint, run = find_agent(launcher, 1)
+        _, endpoint, run, key = find_agent(launcher, 1)
+        assert key is None
         keys = Keys(run)
-        watch = watch_factory(endpoint, run)
+        watch = watch_factory(endpoint, run, key)
         watch.wait_tick(10)  # the world is ticking: it sees all that follows
         sent = {"state": 0, "cmd": 0}
         rogue = open_session(connect=[endpoint])
@@ -261,6 +266,10 @@ def test_rogue_publisher_is_dropped_and_counted(tmp_path: Path, watch_factory: A
     assert rej["state"] == sent["state"] and rej["cmd"] == sent["cmd"], (rej, sent)
     assert rej["unknown"] == 1
     assert m["lost"] == []
+    # the run says what it saw: degraded (exit 0), by the rejected messages only
+    total = sent["state"] + sent["cmd"] + 1 + 4 * len(rogue_payloads(1, "state"))
+    assert m["verdict"] == {"status": "degraded",
+                            "reasons": [f"{total} messages rejected as invalid (bound 0)"]}, m["verdict"]
     assert_v_straight_acceptance(m)
     # and the agents dropped the bad states of their leaders (2 follows 1, 4 follows 2, ...)
     agents = m["runtime"]["agents"]
@@ -279,8 +288,8 @@ def test_interrupt_leaves_nothing_behind(sig: int, tmp_path: Path, watch_factory
     out = tmp_path / "run"
     launcher = start_run(out, "v-straight", "--engine", "lockstep")
     try:
-        _, endpoint, run = find_agent(launcher, 5)
-        watch = watch_factory(endpoint, run)
+        _, endpoint, run, key = find_agent(launcher, 5)
+        watch = watch_factory(endpoint, run, key)
         watch.wait_tick(100)
         kids = psutil.Process(launcher.pid).children(recursive=True)
         assert len(kids) >= 7  # router, world, 5 agents
@@ -291,6 +300,7 @@ def test_interrupt_leaves_nothing_behind(sig: int, tmp_path: Path, watch_factory
         if launcher.poll() is None:
             launcher.kill()
     assert launcher.returncode == 128 + sig, stderr  # 130 for Ctrl-C, 143 for SIGTERM
+    assert key is not None and not key.parent.exists()  # the run's credentials are gone too
     gone, alive = psutil.wait_procs(kids, timeout=10)
     assert not [p for p in alive if p.is_running()], "children left behind"
     assert not descendants()
@@ -407,8 +417,8 @@ def test_frozen_agent_is_lost_after_its_lease(tmp_path: Path, watch_factory: Any
     out = tmp_path / "run"
     launcher = start_run(out, "v-straight", "--engine", "lockstep", "--set", "duration_s=12")
     try:
-        victim, endpoint, run = find_agent(launcher, 5)
-        watch = watch_factory(endpoint, run)
+        victim, endpoint, run, key = find_agent(launcher, 5)
+        watch = watch_factory(endpoint, run, key)
         watch.wait_tick(150)
         t0 = time.monotonic()
         os.kill(victim.pid, signal.SIGSTOP)
@@ -435,8 +445,8 @@ def test_crash_fails_the_run_with_the_log_tail(who: str, tmp_path: Path, watch_f
     out = tmp_path / "run"
     launcher = start_run(out, "v-straight", "--engine", "lockstep")
     try:
-        agent, endpoint, run = find_agent(launcher, 3)
-        watch = watch_factory(endpoint, run)
+        agent, endpoint, run, key = find_agent(launcher, 3)
+        watch = watch_factory(endpoint, run, key)
         watch.wait_tick(100)
         if who == "agent":
             victim = agent

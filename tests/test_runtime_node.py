@@ -87,7 +87,7 @@ def test_corrupted_delivery_is_dropped() -> None:
     f = s.flight_formation
     n = AgentNode(s, f, 2, engine="realtime", link=Corrupting())
     n.on_leader_state(StateMsg(1, 1, 0.02, 0.0, 0.0, 0.0, 0.0, 0), b"x", now=0.02)
-    assert n.rejected == 1 and n.next_due() is None
+    assert n.corrupted == 1 and not n.rejected and n.next_due() is None
 
 
 def test_inbox_drain_yields_to_the_loop() -> None:

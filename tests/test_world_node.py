@@ -52,7 +52,10 @@ class FakeBus:
             self.start_agent(uid)
 
     def start_agent(self, uid: int) -> None:
-        self.nodes[uid] = node_from_config(self.cfg, uid)
+        """A fresh agent process: it asks the world for its config now (the world's tick in
+        it anchors the agent's window of acceptable ticks)."""
+        cfg = codec.decode("config", codec.encode(self.world.config_reply()))
+        self.nodes[uid] = node_from_config(cfg, uid)
         self.world.on_alive(uid, True, now=self.now)
 
     def lose(self, uid: int) -> None:
@@ -133,8 +136,8 @@ class FakeBus:
             self._agents_step()
             if any(n.done for n in self.nodes.values()):
                 for n in list(self.nodes.values()):
-                    w.on_message("report", AgentReport(n.uav, n.steps, 0, 0.0, 0.0, 0.0, n.rejected, 0.0, 0.0),
-                                 now=self.now)
+                    rep = AgentReport(n.uav, n.steps, 0, 0.0, 0.0, 0.0, sum(n.rejected.values()), 0.0, 0.0)
+                    w.on_message("report", rep, now=self.now)
                 self.nodes.clear()
             if not actions and not w.finished:
                 t = w.timer()
@@ -176,7 +179,7 @@ def test_in_memory_lockstep_with_faults_equals_inprocess(name: str) -> None:
     nodes = dict(bus.nodes)
     w = bus.fly()
     same_as_inprocess(s, w)
-    assert sum(n.rejected for n in nodes.values()) > 0
+    assert sum(n.corrupted for n in nodes.values()) > 0
     mine = w.ledger.extra(s.dt_s, w.sim.n_ticks, faulted=True)
     ref = run_inprocess(s).extra
     for key in ("faults", "lost_messages", "stale_fraction", "stale_time_s", "events"):

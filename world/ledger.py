@@ -34,6 +34,7 @@ class RunLedger:
         self.n_lost = 0  # how many are not alive now (a Python int: tested every tick)
         self.lost: dict[int, float] = {}  # held lost now: uav -> since (s)
         self.lost_log: list[dict[str, Any]] = []  # every loss, as metrics.json's ``lost``
+        self.killed: set[int] = set()  # UAVs a [[faults.process]] kill took (asked for)
         self.events: list[dict[str, Any]] = []
         self.rejected: Counter[str] = Counter(dict.fromkeys(reject_kinds, 0))
         self.link_counters: dict[str, dict[str, int]] = {}
@@ -58,6 +59,7 @@ class RunLedger:
         """A ``[[faults.process]]`` kill: lost, with the event ``agent killed``."""
         if not self.lose(uid, t):
             return False
+        self.killed.add(uid)
         self.event(t, f"uav {uid}: agent killed")
         return True
 

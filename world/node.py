@@ -48,6 +48,7 @@ from world.metrics import compute_metrics
 from world.result import RunResult
 from world.sim import WorldSim
 from world.tick import Ticker
+from world.verdict import Evidence, verdict
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +96,7 @@ class WorldNode:
     restarted agent's)."""
 
     def __init__(self, s: Scenario, f: Formation, run: str, engine: Engine, *,
-                 timeout_s: float = 60.0, record: bool = True) -> None:
+                 timeout_s: float = 60.0, record: bool = True, world_id: str = "") -> None:
         if engine not in (Engine.LOCKSTEP, Engine.REALTIME):
             raise ValueError(f"not a multi-process engine: {engine!r}")
         self.s, self.f, self.run, self.engine = s, f, run, engine
@@ -141,6 +142,12 @@ class WorldNode:
         self.max_behind_s = 0.0  # realtime: the most a tick was late, s
         self.failure: str | None = None
         self._tick_ended = False  # a tick ended in this poll: the next may start at once
+        self.world_id = world_id  # this world's session id (its ``alive/world-id`` token)
+        self.second_worlds: list[str] = []  # other worlds seen on this run id
+        self.stalled: dict[int, float] = {}  # uav -> t_s when its dead control loop was held lost
+        self.stall_s = s.verdict.stall_s
+        self._heard = np.zeros(n)  # shell time of each UAV's newest command (realtime)
+        self._tick_sent_at = 0.0  # shell time at which the current lockstep tick was sent
 
     # ------------------------------------------------------------ status
     @property
@@ -157,7 +164,7 @@ class WorldNode:
 
     def config_reply(self) -> RunConfig:
         return RunConfig(self.run, str(self.engine), self.s.to_toml_dict(), self.s.source,
-                         self.f.to_toml_dict(), self.ids)
+                         self.f.to_toml_dict(), self.ids, self.k)
 
     # ------------------------------------------------------------ inputs
     def on_reject(self, kind: str, why: str = "") -> None:
@@ -170,20 +177,41 @@ class WorldNode:
 
     def on_message(self, kind: str, msg: Any, *, now: float) -> bool:
         """A decoded message of a UAV (``cmd``, ``state``, ``report``; the rest is only
-        validated). True if the node has something to do now (call :meth:`poll`)."""
+        validated). True if the node has something to do now (call :meth:`poll`).
+
+        A command or state of a tick not sent yet, a report before the end of the run or a
+        second report of a UAV is rejected (counted); a tick means another world ticks on
+        this run id."""
+        if kind in ("cmd", "state") and msg.seq >= self.k + (1 if self._stage == _COMMANDS else 0):
+            self.on_reject(kind, f"{kind} of uav {msg.uav} for tick {msg.seq}, not sent yet")
+            return False
         if kind == "cmd":
-            return self._on_cmd(msg)
+            return self._on_cmd(msg, now)
         if kind == "state":
             self._stale_now[msg.uav] = (msg.seq, bool(msg.stale))
         elif kind == "report":
+            if not self.finished_ticks or msg.uav in self.reports:
+                self.on_reject("report", f"report of uav {msg.uav} before the end or twice")
+                return False
             self.reports[msg.uav] = msg
             return self._stage == _REPORTS and self._reports_in()
+        elif kind == "tick":
+            self.on_world_id("a second tick publisher", True, now=now)
         return False
 
-    def _on_cmd(self, msg: CommandReport) -> bool:
+    def on_world_id(self, zid: str, alive: bool, *, now: float) -> bool:
+        """A world's identity token (``alive/world-id/<zid>``) came or went: another world
+        than this one on the run id fails the run."""
+        if alive and zid != self.world_id and zid not in self.second_worlds:
+            log.error("a second world on run %s: %s", self.run, zid)
+            self.second_worlds.append(zid)
+        return False
+
+    def _on_cmd(self, msg: CommandReport, now: float) -> bool:
         i = self.index[msg.uav]
         if not self.ledger.alive[i]:
             return False
+        self._heard[i] = now
         if self.lockstep:
             if self._stage != _COMMANDS or msg.seq != self.k or msg.uav not in self.pending:
                 return False
@@ -232,7 +260,11 @@ class WorldNode:
                 self._kills.discard(uid)
                 return True
         elif not ok:
-            log.warning("uav %d: the launcher did not restart it", uid)
+            log.warning("uav %d: the launcher did not restart it: it stays lost", uid)
+            self.restarting.pop(uid, None)
+            if uid in self._token_waits:
+                self._token_waits.discard(uid)
+                return True
         return False
 
     def on_fault_counters(self, links: dict[str, dict[str, int]] | None, *, now: float) -> bool:
@@ -251,9 +283,12 @@ class WorldNode:
         return False
 
     # ------------------------------------------------------------ lost UAVs
-    def _mark_lost(self, uid: int, now: float) -> None:
+    def _mark_lost(self, uid: int, now: float, *, killed: bool = False) -> None:
         i = self.index[uid]
-        self.ledger.lose(uid, self.sim.t)
+        if killed:
+            self.ledger.kill(uid, self.sim.t)
+        else:
+            self.ledger.lose(uid, self.sim.t)
         self.cmd[i] = 0.0  # a lost UAV hovers
         self.mode[i] = int(Mode.WAITING)
         self.a_m[i] = 0.0
@@ -274,6 +309,7 @@ class WorldNode:
         self.a_m[i] = 0.0
         self._last_obs[i] = None  # the fresh process holds no obstacle set: send it again
         self._stale_now.pop(uid, None)
+        self._heard[i] = np.inf  # its stall clock starts at the next tick
         log.warning("uav %d: restarted agent taken back at t = %.3f s (tick %d)", uid, self.sim.t,
                     self.k)
 
@@ -290,8 +326,7 @@ class WorldNode:
         zero command), and its process SIGKILLed by the launcher."""
         if not self.ledger.is_alive(uid):
             return
-        self._mark_lost(uid, 0.0)
-        self.ledger.event(self.sim.t, f"uav {uid}: agent killed")
+        self._mark_lost(uid, 0.0, killed=True)
         self._out.append(AskLauncher("kill", uid, KILL_WAIT_S))
         if wait:
             self._kills.add(uid)
@@ -376,6 +411,7 @@ class WorldNode:
             if len(self.up) == len(self.ids):
                 log.info("all %d agents up", len(self.ids))
                 self._t0 = now
+                self._heard[:] = now
                 self._stage = _FAULTS
                 return True
             if now >= self._start_deadline:
@@ -404,11 +440,13 @@ class WorldNode:
                     self.late_ticks += 1
                 self.max_behind_s = max(self.max_behind_s, behind)
                 self._faults_realtime()
+                self._stalls_realtime(now)
             self._clearance, self._sensed = self.sim.sense()
             self._send_tick()
             if self.lockstep:
                 self.pending = {u for i, u in enumerate(self.ids) if self.ledger.alive[i]}
-                self._wait_until = now + RESEND_S
+                self._wait_until = now + min(RESEND_S, self.stall_s)
+                self._tick_sent_at = now
                 self._stage = _COMMANDS
             else:
                 self._finish_tick(behind)
@@ -421,11 +459,15 @@ class WorldNode:
                 self._stage = _FAULTS
                 return True
             if self._wait_until is not None and now >= self._wait_until:
+                if now - self._tick_sent_at >= self.stall_s - 1e-9:
+                    for uid in sorted(self.pending):
+                        self._stall(uid, now)
+                    return True
                 self.resends += 1
                 log.warning("tick %d: no command yet from %s after %.1f s: sending the tick again",
-                            self.k, sorted(self.pending), RESEND_S * self.resends)
+                            self.k, sorted(self.pending), now - self._tick_sent_at)
                 self._send_tick(only=set(self.pending))
-                self._wait_until = now + RESEND_S
+                self._wait_until = min(now + RESEND_S, self._tick_sent_at + self.stall_s)
             return False
         if st == _COLLECT:
             return False  # the shell calls counters_collected
@@ -471,6 +513,22 @@ class WorldNode:
         self._stage = _PUBLISH
         return True
 
+    def _stall(self, uid: int, now: float) -> None:
+        """A live agent that commands nothing for ``stall_s``: its process may be up, its
+        control loop is dead: held lost (its UAV hovers) and said so in the verdict."""
+        log.error("uav %d: no command for %.1f s: its control loop is held dead (lost)", uid,
+                  self.stall_s)
+        self.stalled[uid] = round(self.sim.t, 9)
+        self._mark_lost(uid, now)
+        self.ledger.event(self.sim.t, f"uav {uid}: no command for {self.stall_s:g} s: held lost")
+
+    def _stalls_realtime(self, now: float) -> None:
+        for i, uid in enumerate(self.ids):
+            if self._heard[i] == np.inf:
+                self._heard[i] = now
+            elif self.ledger.alive[i] and now - self._heard[i] > self.stall_s:
+                self._stall(uid, now)
+
     def _faults_realtime(self) -> None:
         """Kills and restart requests at the wall time of their tick; a restarted agent is
         taken back at the first tick after its token is up."""
@@ -510,7 +568,13 @@ class WorldNode:
         s, f = self.s, self.f
         metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m, cfg=s.metrics)
         led = self.ledger.extra(s.dt_s, self.sim.n_ticks, faulted=self.track_faults)
-        extra: dict[str, Any] = {"lost": led.pop("lost"), "rejected_messages": led.pop("rejected_messages"),
+        ev = Evidence(self.ids, self.sim.n_ticks, lost=list(self.ledger.lost_log), killed=set(self.ledger.killed),
+                      stalled=dict(self.stalled), reports=dict(self.reports), late_ticks=self.late_ticks,
+                      behind_s=self.max_behind_s, second_world=list(self.second_worlds),
+                      rejected=sum(self.ledger.rejected.values())
+                      + sum(r.rejected for r in self.reports.values()))
+        extra: dict[str, Any] = {"verdict": verdict(ev, s.verdict), "lost": led.pop("lost"),
+                                 "rejected_messages": led.pop("rejected_messages"),
                                  "runtime": {**runtime, **self.runtime_stats()}}
         extra.update(led)
         return RunResult(s, f, rec, metrics, str(self.engine), self.sim.obstacles.to_dicts(), extra)
@@ -530,13 +594,15 @@ class WorldNode:
             agents[str(uid)] = {
                 "steps": r.steps, "deadline_misses": r.deadline_misses,
                 "step_p99_ms": round(r.step_p99_ms, 6), "cpu_s": round(r.cpu_s, 3),
-                "rss_mb": round(r.rss_mb, 2), "rejected": r.rejected,
+                "rss_mb": round(r.rss_mb, 2), "rejected": r.rejected, "corrupted": r.corrupted,
+                "superseded": r.superseded,
                 "loop_cpu_pct": round(100.0 * r.loop_cpu_s / r.loop_s, 2) if r.loop_s > 0 else None,
             }
         return {
             "ticks": int(self.sim.k),
             "resent_ticks": self.resends,
             "late_ticks": self.late_ticks,
+            "max_behind_s": round(self.max_behind_s, 6),
             "leader_state_latency_us": _pcts(np.asarray(lat)),  # publish -> the follower's event loop
             "leader_state_rx_latency_us": _pcts(np.asarray(rx)),  # publish -> the follower's process
             "agents": agents,

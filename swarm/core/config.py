@@ -98,6 +98,23 @@ class MetricsConfig:
 
 
 @dataclass
+class VerdictConfig:
+    """When a run says it failed or was degraded (``metrics.json`` ``verdict``; docs/PROTOCOL.md,
+    "A run says when it failed"): bounds on what the runtime measured."""
+
+    deadline_miss_max: float = _f(0.01, "a UAV missing more than this fraction of its control "
+                                  "deadlines degrades the run", lo=0.0, hi=1.0)
+    late_ticks_max: float = _f(0.01, "more than this fraction of the world's ticks late by over a "
+                               "step degrades the run", lo=0.0, hi=1.0)
+    behind_max_s: float = _f(1.0, "the world falling further behind the wall clock fails the run, s",
+                             positive=True)
+    rejected_max: int = _f(0, "more messages than this rejected by the world and the agents "
+                           "degrades the run", lo=0)
+    stall_s: float = _f(5.0, "a live agent that sends no command for this long is held lost "
+                        "(its control loop is dead), s", positive=True)
+
+
+@dataclass
 class ObstacleConfig:
     """One obstacle: a circle or a rotated rectangle."""
 
@@ -122,6 +139,7 @@ class Scenario:
     control: ControlConfig = field(default_factory=ControlConfig)
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    verdict: VerdictConfig = field(default_factory=VerdictConfig)
     obstacle: list[ObstacleConfig] = field(default_factory=list)
     faults: FaultsConfig | None = None  # the [faults] table; None: no fault layer
     source: str = field(default="<built-in>", metadata={"internal": True})
@@ -183,7 +201,7 @@ def _plain(v: Any) -> Any:
 
 
 SECTIONS = {"leader": LeaderConfig, "init": InitConfig, "control": ControlConfig,
-            "avoidance": AvoidanceConfig, "metrics": MetricsConfig}
+            "avoidance": AvoidanceConfig, "metrics": MetricsConfig, "verdict": VerdictConfig}
 
 
 def _check_value(src: str, key: str, f: dataclasses.Field[Any], typ: Any, v: Any) -> Any:

@@ -104,11 +104,13 @@ class AgentReport:
     step_p99_ms: float  # 99th percentile of the step's own compute time, ms
     cpu_s: float  # process CPU time (user + system), s, start-up included
     rss_mb: float  # resident set size at the end, MiB
-    rejected: int  # messages this agent dropped as invalid
+    rejected: int  # messages from the mesh this agent dropped as invalid
     loop_s: float  # wall time from its first control step to its last, s
     loop_cpu_s: float  # CPU time over that span, s (steady state: loop_cpu_s / loop_s)
     latency_us: tuple[float, ...] = ()  # sample of leader-state latencies publish->event loop, us
     rx_latency_us: tuple[float, ...] = ()  # the same samples publish->process (zenoh callback)
+    corrupted: int = 0  # copies the fault layer corrupted that no longer decoded (dropped)
+    superseded: int = 0  # samples a newer one on the same key replaced before they were read
 
 
 @dataclass(frozen=True)
@@ -121,3 +123,4 @@ class RunConfig:
     source: str  # where the scenario came from (for messages)
     formation: dict[str, Any]  # Formation.to_toml_dict()
     ids: tuple[int, ...]  # UAV ids in formation order
+    tick: int = 0  # the world's tick when it answered (0 before the run starts)

@@ -21,6 +21,7 @@ from world.metrics import compute_metrics
 from world.result import RunResult
 from world.sim import WorldSim
 from world.tick import Ticker
+from world.verdict import Evidence, verdict
 
 PROGRESS_EVERY = 500  # ticks between calls of ``progress``
 
@@ -68,5 +69,7 @@ def run_inprocess(s: Scenario, *, record: bool = True,
             ledger.reject("state", bus.rejected)
     rec = sim.recorder
     metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m, cfg=s.metrics) if rec is not None else {}
-    extra = ledger.extra(s.dt_s, sim.n_ticks, faulted=fc is not None)
+    extra = {"verdict": verdict(Evidence(ledger.ids, sim.n_ticks, lost=list(ledger.lost_log),
+                                         killed=set(ledger.killed)), s.verdict),
+             **ledger.extra(s.dt_s, sim.n_ticks, faulted=fc is not None)}
     return RunResult(s, f, rec, metrics, str(Engine.INPROC), sim.obstacles.to_dicts(), extra)

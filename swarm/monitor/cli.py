@@ -17,6 +17,7 @@ from swarm.monitor import DEFAULT_GRPC_PORT, DEFAULT_RATE_HZ, DEFAULT_TIMEOUT_S,
 from swarm.output.rundir import check_out_file
 from swarm.runtime.lifecycle import setup_logging
 from swarm.runtime.router import DEFAULT_LISTEN
+from swarm.wire.keys import load_key
 from swarm.wire.transport import Keys, endpoints
 
 if TYPE_CHECKING:
@@ -50,6 +51,9 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--rate-hz", type=float, default=DEFAULT_RATE_HZ,
                    help=f"log each UAV at most this often per simulated second (default "
                    f"{DEFAULT_RATE_HZ:g}; 0: every step)")
+    p.add_argument("--key", type=Path, default=None, metavar="FILE",
+                   help="the monitor's key file for a router with --secure (swarm keys; "
+                   "`swarm run` prints the one of its run)")
     p.add_argument("--timeout-s", type=float, default=DEFAULT_TIMEOUT_S,
                    help="wait this long for the router, the run and its config, s")
     p.set_defaults(func=cmd_monitor)
@@ -81,9 +85,10 @@ def options_from_args(args: argparse.Namespace) -> MonitorOptions:
         raise ConfigError("swarm monitor", "--timeout-s", "must be > 0")
     if not (args.rate_hz >= 0 and math.isfinite(args.rate_hz)):
         raise ConfigError("swarm monitor", "--rate-hz", "must be >= 0")
+    key = load_key(args.key, user="monitor") if args.key is not None else None
     return MonitorOptions(connect=connect, run=args.run,
                           sinks=sinks, timeout_s=args.timeout_s, rate_hz=args.rate_hz,
-                          stay=bool(args.stay))
+                          stay=bool(args.stay), key=key)
 
 
 def _print_ready(run: str, opened: Opened) -> None:

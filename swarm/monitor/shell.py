@@ -20,6 +20,7 @@ from swarm.monitor.sinks import Opened, Sinks, open_recording, send_run_info
 from swarm.output.rerun_log import blueprint
 from swarm.runtime.lifecycle import die_with_parent, until_signal
 from swarm.wire import codec
+from swarm.wire.keys import Key
 from swarm.wire.transport import Keys, Mesh, get_blocking, open_session
 
 log = logging.getLogger(__name__)
@@ -37,6 +38,7 @@ class MonitorOptions:
     timeout_s: float = DEFAULT_TIMEOUT_S  # discovery, the world, its config
     rate_hz: float = DEFAULT_RATE_HZ  # states logged per UAV per simulated second (0: all)
     stay: bool = False  # --serve: keep serving after the run until SIGINT/SIGTERM
+    key: Key | None = None  # the monitor's key for a secured router (swarm keys)
 
 
 @dataclass
@@ -125,7 +127,8 @@ class MonitorShell:
         where = ", ".join(opts.connect)
         loop = self.loop
         deadline = loop.time() + opts.timeout_s
-        session = await asyncio.to_thread(open_session, mode="client", connect=opts.connect)
+        session = await asyncio.to_thread(open_session, mode="client", connect=opts.connect,
+                                        key=opts.key)
         try:
             run = opts.run or await discover_run(session, where, opts.timeout_s)
             keys = Keys(run)
@@ -152,7 +155,8 @@ class MonitorShell:
             send_run_info(self.opened.rec, setup)
             core = self.core = MonitorCore(keys, setup, self.opened.rec, rate_hz=opts.rate_hz)
             pump = loop.create_task(self._pump())
-            mesh.subscribe(keys.all, self._on_data)
+            # lockstep (or every step asked for): each message, in order; else the newest per key
+            mesh.subscribe(keys.all, self._on_data, every=setup.engine == "lockstep" or opts.rate_hz == 0)
             self._wake.set()  # the liveliness news queued so far
             log.info("monitoring run %s (%s, %s, %d UAVs) on %s -> %s", run, setup.engine,
                      setup.scenario.name, setup.formation.n, where, opts.sinks.describe())

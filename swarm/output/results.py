@@ -23,6 +23,8 @@ def summarize(spec: dict[str, Any], doc: dict[str, Any]) -> dict[str, Any]:
     row: dict[str, Any] = {"run_id": spec["run_id"], "scenario": Path(spec["scenario"]).stem
                            if spec["scenario"].endswith(".toml") else spec["scenario"],
                            "seed": spec["seed"], "engine": spec["engine"]}
+    v = doc.get("verdict") or {"status": "ok", "reasons": []}
+    row["verdict"], row["verdict_reasons"] = v["status"], "; ".join(v["reasons"])
     row.update(spec["params"])
     for k in RESULT_METRICS:
         row[k] = doc.get(k)
@@ -59,7 +61,8 @@ def write_results(path: Path, rows: list[dict[str, Any]], grid_keys: list[str]) 
         for r in rows:
             found.update(layer_columns(r, m))
         layer_cols += [found[L] for L in sorted(found)]
-    cols = ["run_id", "scenario", "seed", "engine", *grid_keys, *RESULT_METRICS, *layer_cols]
+    cols = ["run_id", "scenario", "seed", "engine", "verdict", *grid_keys, *RESULT_METRICS, *layer_cols,
+            "verdict_reasons"]
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")

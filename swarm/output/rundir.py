@@ -211,6 +211,7 @@ def metrics_document(r: RunResult) -> dict[str, Any]:
         "seed": s.seed,
         "duration_s": s.duration_s,
         "dt_s": s.dt_s,
+        "verdict": r.extra.get("verdict", {"status": "ok", "reasons": []}),
         "n_uav": r.formation.n,
         "maintenance": s.avoidance.maintenance,
         "d_safe_m": s.avoidance.d_safe_m,

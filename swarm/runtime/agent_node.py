@@ -19,7 +19,9 @@ where :class:`faults.layer.FaultLayer` sits) before the batch sees it.
 from __future__ import annotations
 
 import dataclasses
+import math
 import random
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -35,8 +37,11 @@ from swarm.core.messages import CommandReport, ObstaclesMsg, RunConfig, StateMsg
 from swarm.core.obstacles import ObstacleSet
 from swarm.wire import codec
 from swarm.wire.codec import resolve_config
+from world.sim import n_ticks
 
 LATENCY_SAMPLES = 2000  # leader-state latencies kept for the report (reservoir)
+SEQ_WINDOW_S = 1.0  # realtime: a message at most this far ahead of the newest tick held
+MAX_LATENCY_US = 1e7  # a latency sample beyond 10 s comes from a bad clock stamp: not kept
 EPS_S = 1e-9
 MAX_HELD_OBSTACLE_SETS = 64
 
@@ -83,7 +88,7 @@ class AgentNode:
     """One UAV's runtime state around ``make_batch(scenario, formation, [index])``."""
 
     def __init__(self, s: Scenario, f: Formation, uav: int, *, engine: Engine,
-                 link: Link | None = None, rng_seed: int | None = None) -> None:
+                 link: Link | None = None, rng_seed: int | None = None, start_tick: int = 0) -> None:
         if uav not in f.ids:
             raise SwarmError(f"uav {uav} is not in formation {f.name} (ids {list(f.ids)})")
         engine = Engine(engine)
@@ -113,7 +118,14 @@ class AgentNode:
         self.prev_lost: frozenset[int] = frozenset()  # lost in the newest earlier tick
         self.last: Outputs | None = None
         self.steps = 0
-        self.rejected = 0
+        self.rejected: Counter[str] = Counter()  # mesh messages refused, by kind
+        self.corrupted = 0  # copies the fault layer corrupted beyond decoding
+        self.start_tick = int(start_tick)  # the world's tick when it sent its config
+        self.n_ticks = n_ticks(s)
+        self._ids = frozenset(int(u) for u in f.ids)
+        # how far ahead of the newest tick held a message may be: one tick of transport in
+        # lockstep (and one more for a world repeating a tick), SEQ_WINDOW_S in realtime
+        self.window = 2 if self.lockstep else max(2, math.ceil(SEQ_WINDOW_S / s.dt_s))
         self._obs_src: tuple[dict[str, Any], ...] | None = None
         self._obs_set = ObstacleSet.empty()
         self._rng = random.Random(uav if rng_seed is None else rng_seed)
@@ -130,7 +142,25 @@ class AgentNode:
     def lost(self) -> frozenset[int]:
         return frozenset(self.tick.lost) if self.tick is not None else frozenset()
 
+    # ---- trust nothing: a message's tick must lie in a window around the newest tick held
+    @property
+    def anchor(self) -> int:
+        """The newest tick this agent holds (the world's tick in its config reply before the
+        first): what a message's ``seq`` is checked against."""
+        return self.tick.seq if self.tick is not None else self.start_tick
+
+    def _admit(self, kind: str, seq: int, t_s: float) -> bool:
+        """True if a message of tick ``seq`` at ``t_s`` may be used: at most ``window``
+        ticks ahead of :attr:`anchor` and stamped with its tick's time (``seq * dt``);
+        else it is counted in :attr:`rejected` and dropped."""
+        if seq > self.anchor + self.window or abs(t_s - seq * self.dt) > 1e-9 * max(1.0, abs(t_s)):
+            self.rejected[kind] += 1
+            return False
+        return True
+
     def on_pose(self, msg: WorldPose) -> bool:
+        if not self._admit("pose", msg.seq, msg.t_s):
+            return False
         if self.pose is None or msg.seq >= self.pose.seq:
             self.pose = msg
             held = self._obstacles
@@ -141,6 +171,8 @@ class AgentNode:
         return False
 
     def on_obstacles(self, msg: ObstaclesMsg) -> None:
+        if not self._admit("obstacles", msg.seq, msg.t_s):
+            return
         held = self._obstacles
         held[msg.seq] = msg
         if len(held) > MAX_HELD_OBSTACLE_SETS:
@@ -157,7 +189,13 @@ class AgentNode:
 
     def on_tick(self, msg: TickMsg) -> bool:
         """Returns True if ``msg`` repeats a tick already answered (the world is asking
-        again: publish :attr:`last` again)."""
+        again: publish :attr:`last` again). A tick out of the window, a ``done`` before the
+        scenario's last tick or a ``lost`` list naming UAVs of no formation is rejected."""
+        if not self._admit("tick", msg.seq, msg.t_s):
+            return False
+        if (msg.done and msg.seq != self.n_ticks) or not all(u in self._ids for u in msg.lost):
+            self.rejected["tick"] += 1
+            return False
         if self.tick is not None and msg.seq < self.tick.seq:
             return False
         if self.tick is not None and msg.seq > self.tick.seq:
@@ -175,9 +213,12 @@ class AgentNode:
         ``t_k >= deliver_at + dt`` (one tick of transport, as :mod:`swarm.bus` does in
         the in-process engine), realtime at the first control step after ``deliver_at``.
         A corrupted copy is decoded again from its flipped bytes and dropped if that
-        fails (counted in :attr:`rejected`), like the in-process engine.
+        fails (counted in :attr:`corrupted`), like the in-process engine.
         """
-        if msg.uav not in self.rx_seq:
+        if msg.uav not in self.rx_seq or not self._admit("state", msg.seq, msg.t_s):
+            return
+        if msg.seq < self.rx_seq[msg.uav]:  # a leader publishes each seq once (a repeat: again)
+            self.rejected["state"] += 1
             return
         if msg.seq > self.rx_seq[msg.uav]:
             self.rx_seq[msg.uav] = msg.seq
@@ -186,15 +227,26 @@ class AgentNode:
         for d in self.link.transmit(msg.uav, self.uav, msg, now=now, payload=payload):
             m = usable(d, codec.decode_state)
             if m is None:
-                self.rejected += 1
+                self.corrupted += 1
                 continue
             self._pending.push(d if m is d.msg else dataclasses.replace(d, msg=m))
 
+    def rank_state(self, leader: int, seq: int | None) -> int | None:
+        """The inbox's rank of a state of ``leader`` with ``seq`` (read in zenoh's callback,
+        before decoding): its seq, or None (dropped there) for one older than the newest
+        held or beyond the window."""
+        if seq is None or seq < self.rx_seq.get(leader, -1) or seq > self.anchor + self.window:
+            return None
+        return seq
+
     def record_latency(self, us: float, rx_us: float | None = None) -> None:
         """A leader state's latency from its publisher to this agent's event loop (``us``)
-        and to this process (``rx_us``, in zenoh's callback), microseconds."""
-        self._lat_seen += 1
+        and to this process (``rx_us``, in zenoh's callback), microseconds. A sample beyond
+        MAX_LATENCY_US (a stamp from a bad clock, or a forged one) is not kept."""
         rx = us if rx_us is None else rx_us
+        if not (abs(us) <= MAX_LATENCY_US and abs(rx) <= MAX_LATENCY_US):
+            return
+        self._lat_seen += 1
         if len(self.latency_us) < LATENCY_SAMPLES:
             self.latency_us.append(us)
             self.rx_latency_us.append(rx)
@@ -283,4 +335,4 @@ def node_from_config(cfg: RunConfig, uav: int) -> AgentNode:
     """Build the node from the world's config reply (DecodeError if it is not valid)."""
     s = resolve_config(cfg)
     f = s.flight_formation
-    return AgentNode(s, f, uav, engine=Engine(cfg.engine), link=make_link(s, f))
+    return AgentNode(s, f, uav, engine=Engine(cfg.engine), link=make_link(s, f), start_tick=cfg.tick)

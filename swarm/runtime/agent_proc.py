@@ -24,7 +24,8 @@ from swarm.core.messages import AgentReport
 from swarm.runtime.agent_node import AgentNode, Outputs, node_from_config
 from swarm.runtime.lifecycle import die_with_parent, parent_alive, until_signal
 from swarm.wire import codec
-from swarm.wire.transport import DEFAULT_LEASE_MS, Keys, Mesh, get_blocking
+from swarm.wire.keys import Key
+from swarm.wire.transport import DEFAULT_LEASE_MS, Keys, Mesh, get_replies
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +38,7 @@ class AgentOptions:
     connect: Sequence[str]
     timeout_s: float = 60.0
     lease_ms: int = DEFAULT_LEASE_MS
+    key: Key | None = None  # credentials for a secured router
 
 
 class AgentShell:
@@ -53,7 +55,7 @@ class AgentShell:
         self.world_gone = False
         self.held_lost = False  # the world's tick lists this UAV as lost
         self.exit_reason = ""
-        self.rejected_by_kind: dict[str, int] = {}
+        self.world_id: str | None = None  # the session id of the world whose config it flies
         self._pub_cmd: Any = None
         self._pub_state: Any = None
         self._pub_report: Any = None
@@ -65,10 +67,36 @@ class AgentShell:
 
     # ---- handlers (event loop thread)
     def _reject(self, e: DecodeError) -> None:
-        self.rejected_by_kind[e.kind] = self.rejected_by_kind.get(e.kind, 0) + 1
-        n = sum(self.rejected_by_kind.values())
+        if self.node is not None:
+            self.node.rejected[e.kind] += 1
+            n = sum(self.node.rejected.values())
+        else:
+            n = 1
         if n <= 10 or n % 1000 == 0:
             log.warning("dropped invalid message (%d so far): %s", n, e)
+
+    def _on_handler_error(self, e: BaseException) -> None:
+        """A handler raised: this agent's logic is broken; it stops (exit 1) rather than
+        hold its token with a dead control loop."""
+        log.error("control logic failed: %r: leaving", e, exc_info=e)
+        self.world_gone = True
+        self.exit_reason = f"control logic failed: {e!r}"
+        self.finished.set()
+
+    def _on_world_id(self, key: str, alive: bool) -> None:
+        """``alive/world-id/<zid>``: the identity of every world on this run id."""
+        zid = key.rsplit("/", 1)[-1]
+        if self.world_id is None or (self.node is not None and self.node.done):
+            return
+        if alive and zid != self.world_id:
+            self.world_gone = True
+            self.exit_reason = (f"a second world ({zid}) on run {self.opts.run!r}, which this agent "
+                                f"joined with world {self.world_id}: leaving")
+            self.finished.set()
+        elif not alive and zid == self.world_id:
+            self.world_gone = True
+            self.exit_reason = f"the world it joined ({zid}) is gone"
+            self.finished.set()
 
     def _on_world_alive(self, key: str, alive: bool) -> None:
         if self.keys.parse_alive(key) != "world":
@@ -101,7 +129,6 @@ class AgentShell:
         try:
             msg = codec.decode(kind, payload, sender=uid)
         except DecodeError as e:
-            node.rejected += 1
             self._reject(e)
             return
         if kind == "state":
@@ -134,6 +161,12 @@ class AgentShell:
             return
         if node.lockstep and node.lockstep_ready():
             self._step_lockstep()
+
+    @staticmethod
+    def _state_rank(node: AgentNode, lid: int) -> Any:
+        """The inbox's rank of leader ``lid``'s states (zenoh's thread; reads only)."""
+        peek, rank = codec.peek_seq, node.rank_state
+        return lambda payload: rank(lid, peek(payload))
 
     def _sim_now(self) -> float:
         node = self.node
@@ -211,15 +244,20 @@ class AgentShell:
         cpu = ru.ru_utime + ru.ru_stime
         t0, c0 = self._first_step or (time.perf_counter(), cpu)
         t1, c1 = self._last_step or (t0, c0)
+        drops = self.mesh.inbox.counts() if self.mesh is not None else {}
+        rejected = (sum(node.rejected.values()) + sum(drops.get("oversize", {}).values())
+                    + sum(drops.get("refused", {}).values()))
         return AgentReport(node.uav, node.steps, self.deadline_misses, p99, cpu, rss_mb,
-                           node.rejected, t1 - t0, c1 - c0, tuple(node.latency_us),
-                           tuple(node.rx_latency_us))
+                           rejected, t1 - t0, c1 - c0, tuple(node.latency_us),
+                           tuple(node.rx_latency_us), node.corrupted,
+                           sum(drops.get("superseded", {}).values()))
 
     # ---- lifecycle
     async def run(self) -> int:
         opts, keys, loop = self.opts, self.keys, self.loop
         mesh = Mesh.open(keys, loop, connect=opts.connect, lease_ms=opts.lease_ms,
-                         connect_timeout_ms=int(opts.timeout_s * 1000))
+                         connect_timeout_ms=int(opts.timeout_s * 1000), key=opts.key)
+        mesh.inbox.on_error = self._on_handler_error
         self.mesh = mesh
         try:
             mesh.watch_liveliness(keys.alive_world, self._on_world_alive)
@@ -234,13 +272,17 @@ class AgentShell:
             self._pub_state = mesh.publisher(keys.state(opts.uav), reliable=node.lockstep)
             self._pub_report = mesh.publisher(keys.report(opts.uav), reliable=True)
             self.node = node
-            mesh.subscribe(keys.pose(opts.uav), self._on_data)
-            mesh.subscribe(keys.obstacles(opts.uav), self._on_data)
-            mesh.subscribe(keys.tick, self._on_data)
+            # lockstep: every message, in order; realtime: the newest per key
+            every = node.lockstep
+            mesh.subscribe(keys.pose(opts.uav), self._on_data, every=every)
+            mesh.subscribe(keys.obstacles(opts.uav), self._on_data, every=every)
+            mesh.subscribe(keys.tick, self._on_data, every=every)
             for lid in node.leaders:
-                mesh.subscribe_timed(keys.state(lid), self._on_state)
+                mesh.subscribe_timed(keys.state(lid), self._on_state, rank=self._state_rank(node, lid),
+                                     every=node.lockstep)
             if node.s.faults is not None:  # the fault layer: its counters, on request
                 mesh.queryable(keys.agent_faults(opts.uav), self._on_faults_query)
+            mesh.watch_liveliness(keys.alive_world_ids, self._on_world_id)
             mesh.token(keys.alive_uav(opts.uav))  # readiness: everything above is declared
             log.info("uav %d up (run %s, %s, leaders %s)", opts.uav, opts.run, node.engine,
                      list(node.leaders) or "-")
@@ -260,9 +302,9 @@ class AgentShell:
             rep = self.report()
             self._pub_report.put(codec.encode(rep))
             log.info("done: %d steps, %d deadline misses, step p99 %.3f ms, cpu %.2f s, "
-                     "rss %.1f MiB, %d rejected %s", rep.steps, rep.deadline_misses,
-                     rep.step_p99_ms, rep.cpu_s, rep.rss_mb, rep.rejected,
-                     self.rejected_by_kind or "")
+                     "rss %.1f MiB, %d rejected %s, %d corrupted, %d superseded", rep.steps,
+                     rep.deadline_misses, rep.step_p99_ms, rep.cpu_s, rep.rss_mb, rep.rejected,
+                     dict(node.rejected) or "", rep.corrupted, rep.superseded)
             return 0
         finally:
             mesh.close()
@@ -285,11 +327,13 @@ class AgentShell:
             if left <= 0:
                 raise RuntimeFailure(f"no valid config from the world on {self.keys.config}: "
                                      f"{last_err}")
-            replies = await asyncio.to_thread(get_blocking, self.mesh.session, self.keys.config,
+            replies = await asyncio.to_thread(get_replies, self.mesh.session, self.keys.config,
                                               min(2.0, left))
-            for p in replies:
+            for p, replier in replies:
                 try:
-                    return node_from_config(codec.decode("config", p), self.opts.uav)
+                    node = node_from_config(codec.decode("config", p), self.opts.uav)
+                    self.world_id = replier
+                    return node
                 except DecodeError as e:
                     last_err = str(e)
                     self._reject(e)

@@ -1,8 +1,13 @@
-"""``swarm router | world | agent``: the runtime's pieces, each runnable by hand.
+"""``swarm keys | router | world | agent``: the runtime's pieces, each runnable by hand.
 
-    swarm router --listen tcp/127.0.0.1:7447
-    swarm world v-straight --connect tcp/127.0.0.1:7447 --engine lockstep --run demo --out runs/demo
-    swarm agent --id 3 --connect tcp/127.0.0.1:7447 --run demo      # one per UAV, any terminal/host
+    swarm keys keys/ --formation v --run demo                        # credentials and ACL, once
+    swarm router --listen tcp/127.0.0.1:7447 --secure keys/
+    swarm world v-straight --connect tcp/127.0.0.1:7447 --engine lockstep --run demo --out runs/demo \
+        --key keys/world.json5
+    swarm agent --id 3 --connect tcp/127.0.0.1:7447 --run demo --key keys/uav-3.json5   # one per UAV
+
+``--insecure`` (router) and no ``--key`` (the others) is the documented exception: a mesh
+that anyone who reaches the router can join and steer.
 """
 
 from __future__ import annotations
@@ -16,13 +21,14 @@ from typing import Any
 from swarm.core.config import load_scenario, scenario_from_dict
 from swarm.core.enums import Engine
 from swarm.core.errors import ConfigError
-from swarm.core.formation import read_text
+from swarm.core.formation import load_formation, read_text
 from swarm.output.rundir import check_out_dir
 from swarm.runtime.agent_proc import AgentOptions, run_agent
 from swarm.runtime.lifecycle import setup_logging
 from swarm.runtime.router import DEFAULT_LISTEN, run_router
 from swarm.runtime.world_proc import WorldOptions, run_world
-from swarm.wire.transport import endpoints
+from swarm.wire.keys import ALL_RUNS, load_key, load_keyset, make_keys, roles, uav_role
+from swarm.wire.transport import Keys, endpoints
 
 DEFAULT_RUN = "default"
 
@@ -32,12 +38,27 @@ def _connect_arg(p: argparse.ArgumentParser) -> None:
                    help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--run", default=DEFAULT_RUN, help=f"run id (default {DEFAULT_RUN!r})")
     p.add_argument("--timeout-s", type=float, default=60.0, help="start-up timeout, s")
+    p.add_argument("--key", type=Path, default=None, metavar="FILE",
+                   help="this process's key file (swarm keys) for a router with --secure")
 
 
 def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("keys", help="credentials, access control and TLS for a secured mesh")
+    p.add_argument("dir", type=Path, help="directory to write the key set in (new or empty)")
+    p.add_argument("--formation", required=True, help="built-in formation name, 'v:K' or a formation TOML")
+    p.add_argument("--run", default=ALL_RUNS, help="run id the set is for (default: any)")
+    p.add_argument("--san", action="append", default=[], metavar="HOST",
+                   help="a name or address the router is reached by (TLS; repeatable)")
+    p.set_defaults(func=cmd_keys)
+
     p = sub.add_parser("router", help="a zenoh router (multi-process runs)")
     p.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
                    help="endpoint to listen on (default tcp/127.0.0.1:7447; port 0: any free port)")
+    sec = p.add_mutually_exclusive_group(required=True)
+    sec.add_argument("--secure", type=Path, metavar="DIR",
+                     help="serve with the credentials, ACL and TLS of this key set (swarm keys)")
+    sec.add_argument("--insecure", action="store_true",
+                     help="serve anyone who reaches it (no credentials, no access control)")
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("world", help="the world process of a multi-process run")
@@ -58,9 +79,27 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.set_defaults(func=cmd_agent)
 
 
+def cmd_keys(args: argparse.Namespace) -> int:
+    f = load_formation(args.formation)
+    if args.run != ALL_RUNS:
+        Keys(args.run)  # a run id the protocol accepts
+    out = make_keys(args.dir, f, run=args.run, sans=args.san)
+    print(f"key set for formation {f.name} ({f.n} UAVs, run {args.run}) in {out}:")
+    print(f"  router: swarm router --secure {out}")
+    print(f"  clients: --key {out}/<role>.json5, roles: {', '.join(roles(f.ids))}")
+    return 0
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     setup_logging("router")
-    return run_router(endpoints(args.listen or [DEFAULT_LISTEN]))
+    listen = endpoints(args.listen or [DEFAULT_LISTEN])
+    secure = None
+    if args.secure is not None:
+        secure = load_keyset(args.secure, "--secure").dir
+        for name in ("router.json5", "passwords.txt", "router-cert.pem", "router-key.pem"):
+            if not (secure / name).is_file():
+                raise ConfigError(str(secure / name), "--secure", "missing from the key set")
+    return run_router(listen, secure=secure)
 
 
 def resolved_scenario_file(path: Path, scenario: Any, argv: list[str]) -> None:
@@ -92,13 +131,19 @@ def cmd_world(args: argparse.Namespace) -> int:
     s, argv = load_world_scenario(args)
     if args.out is not None:
         check_out_dir(Path(args.out))
+    key = None
+    if args.key is not None:
+        key = load_key(args.key, user="world")
+        if key.keyset is not None:
+            key.keyset.check(s.flight_formation, args.run, "--key")
     opts = WorldOptions(engine=Engine(args.engine), run=args.run, connect=endpoints(args.connect),
                         out=args.out, argv=argv, figures=not args.no_figures,
-                        record=not args.no_record, timeout_s=args.timeout_s)
+                        record=not args.no_record, timeout_s=args.timeout_s, key=key)
     return run_world(s, opts)
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
     setup_logging(f"agent-{args.uav}")
+    key = load_key(args.key, user=uav_role(args.uav)) if args.key is not None else None
     return run_agent(AgentOptions(uav=args.uav, run=args.run, connect=endpoints(args.connect),
-                                  timeout_s=args.timeout_s))
+                                  timeout_s=args.timeout_s, key=key))

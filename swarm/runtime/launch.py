@@ -1,18 +1,23 @@
 """``swarm run --engine lockstep|realtime``: a router, the world and one process per UAV.
 
-Every child is a ``python -m swarm ...`` in its own process group, logging to
-``<run dir>/logs/<name>.log``, and dies with the launcher (PR_SET_PDEATHSIG).
-Start-up waits on readiness (the router's ``ready`` line, then the liveliness
-tokens of the world and of every agent), never on sleeps. The run directory is
-staged in a temporary sibling and renamed when complete; when the run fails (a
-crash, a timeout) the staging directory is removed and its logs kept under
-``<out>.failed/``. Ctrl-C or SIGTERM stops every child (SIGTERM, then SIGKILL
-after a grace period) and keeps nothing: the user stopped the run on purpose. A
-child that crashes fails the run with the tail of its log; an agent killed by a
-signal (SIGKILL, SIGTERM) is a lost UAV: the world records it and the run goes
-on. Process faults (``[[faults.process]]``) are the world's to time: it asks the
-launcher (``get swarm/<run>/launcher/kill|restart/<id>``) to SIGKILL an agent, or
-to start a fresh one (logs ``agent-<id>.<n>.log``).
+Every child is a ``python -m swarm ...`` in its own process group, logging to ``<run
+dir>/logs/<name>.log``, and dies with the launcher (PR_SET_PDEATHSIG). Start-up waits on
+readiness (the router's ``ready`` line, then the liveliness tokens of the world and of
+every agent), never on sleeps. The run directory is staged in a temporary sibling and
+renamed when complete; when the run fails (a crash, a timeout) the staging directory is
+removed and its logs kept under ``<out>.failed/``. The mesh is secured by default: a key
+set made for this run (:func:`swarm.wire.keys.make_keys`) in a private temporary
+directory (mode 0700, under ``$XDG_RUNTIME_DIR`` when set) serves the router
+(``--secure``) and gives each child its own key, so no other user of the host can join,
+and it is removed at the end; ``secure=False`` (``swarm run --insecure``) is the
+documented exception. Ctrl-C or SIGTERM stops every child (SIGTERM, then SIGKILL after a
+grace period) and keeps nothing: the user stopped the run on purpose. A child that
+crashes fails the run with the tail of its log; an agent killed by a signal (SIGKILL,
+SIGTERM) is a lost UAV: the world records it and the run goes on. Process faults
+(``[[faults.process]]``) are the world's to time: it asks the launcher (``get
+swarm/<run>/launcher/kill|restart/<id>``) to SIGKILL an agent, or to start a fresh one
+(logs ``agent-<id>.<n>.log``); the launcher does so only for the UAVs, and as many
+times, as the scenario's faults name (any other request is refused).
 """
 
 from __future__ import annotations
@@ -21,23 +26,30 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import os
 import secrets
 import shutil
 import signal
 import sys
+import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from swarm.core.config import Scenario
 from swarm.core.enums import Engine
-from swarm.core.errors import ConfigError, Interrupted, RuntimeFailure
+from swarm.core.errors import ConfigError, DecodeError, Interrupted, OutputError, RuntimeFailure
 from swarm.monitor.cli import monitor_argv
 from swarm.output.rundir import check_out_dir, staging
 from swarm.runtime.commands import resolved_scenario_file
 from swarm.runtime.lifecycle import PARENT_ENV
+from swarm.runtime.world_proc import EXIT_OUTPUT
+from swarm.wire.codec import decode
+from swarm.wire.keys import ALL_RUNS, load_key, make_keys, uav_role
 from swarm.wire.transport import Keys, Mesh
+from world.sim import n_ticks
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +88,10 @@ class Launch:
     lost: set[str] = field(default_factory=set)  # tokens gone while the world ran
     world_done: bool = False
     agent_args: Any = None  # uid -> the argv of `swarm agent --id uid ...` (restarts)
+    plan: list[tuple[int, str, int]] = field(default_factory=list)  # process faults left: (tick, op, uav)
+    slack_ticks: int = 0  # a request may come this many ticks before the newest tick seen
+    tick_seen: int = -1  # the newest world tick seen
+    refused: int = 0  # process-fault requests refused (not in the scenario's faults)
     _tasks: set[Any] = field(default_factory=set)
 
     async def spawn(self, name: str, role: str, args: list[str], *, uav: int | None = None,
@@ -121,12 +137,35 @@ class Launch:
         ``<id>`` (restart: then start a fresh ``swarm agent --id <id>``); the reply
         ``ok`` (or ``error ...``) once done."""
         parsed = Keys(self.run).parse_launcher(str(query.key_expr))
-        if parsed is None:
+        j = None if parsed is None else self._planned(*parsed)
+        if parsed is None or j is None:
+            self.refused += 1
+            log.warning("refused a process-fault request on %s (newest tick %d): not one the "
+                        "scenario's [[faults.process]] names at this time", query.key_expr, self.tick_seen)
+            with contextlib.suppress(Exception):
+                query.reply_err(b"refused: not a process fault of this scenario at this time")
             query.drop()
             return
+        del self.plan[j]
         task = asyncio.get_running_loop().create_task(self._process_fault(*parsed, query))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+
+    def _planned(self, op: str, uid: int) -> int | None:
+        """The index in :attr:`plan` of the first fault ``op`` of ``uid`` due by now (its
+        tick at most :attr:`slack_ticks` after the newest tick seen), or None."""
+        for j, (k, o, u) in enumerate(self.plan):
+            if o == op and u == uid and k <= self.tick_seen + self.slack_ticks:
+                return j
+        return None
+
+    def on_tick(self, key: str, payload: bytes) -> None:
+        """The world's tick, to know the time a process-fault request comes at."""
+        try:
+            seq = decode("tick", payload).seq
+        except DecodeError:
+            return
+        self.tick_seen = max(self.tick_seen, seq)
 
     async def _process_fault(self, op: str, uid: int, query: Any) -> None:
         reply = b"ok"
@@ -156,10 +195,13 @@ class Launch:
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(self.changed.wait(), max(timeout_s, 0.0))
 
-    def failure(self) -> Child | None:
-        """A child that crashed (a lost agent is not a failure)."""
+    def failure(self, *, world_ok: bool = False) -> Child | None:
+        """A child that crashed (a lost agent is not a failure; ``world_ok``: the world's
+        end was judged already)."""
         for c in self.children:
             if c.rc is None or c.rc == 0 or c.stopped or c.role == "monitor":  # monitors watch
+                continue
+            if world_ok and c.role == "world":
                 continue
             if c.role == "agent" and c.rc in _KILLED:
                 continue
@@ -234,18 +276,53 @@ def _failed_dir(out: Path) -> Path:
     return cand
 
 
+@contextlib.contextmanager
+def run_keys(s: Scenario, secure: bool) -> Iterator[Path | None]:
+    """The key set of one run (None if not ``secure``): made in a private temporary
+    directory (0700; under ``$XDG_RUNTIME_DIR`` when it is usable) and removed at the end."""
+    if not secure:
+        yield None
+        return
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    base = xdg if xdg and os.path.isdir(xdg) and os.access(xdg, os.W_OK | os.X_OK) else None
+    _remove_stale_keys(Path(base or tempfile.gettempdir()))
+    d = Path(tempfile.mkdtemp(prefix=f"swarm-keys-{os.getpid()}-", dir=base))
+    try:
+        make_keys(d, s.flight_formation, run=ALL_RUNS)
+        yield d
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _remove_stale_keys(base: Path) -> None:
+    """Remove the key sets of this user's launchers that died without cleaning up (SIGKILL):
+    ``swarm-keys-<pid>-*`` whose launcher ``<pid>`` is gone."""
+    for d in base.glob("swarm-keys-*-*"):
+        pid = d.name.split("-")[2]
+        try:
+            if not pid.isdecimal() or d.stat().st_uid != os.getuid():
+                continue
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+        except OSError:  # alive (EPERM: another user's), or gone meanwhile
+            continue
+
+
 def run_multiprocess(s: Scenario, *, engine: Engine, out: Path, argv: list[str], figures: bool = True,
                      record: bool = True, rerun: str | None = None,
-                     timeout_s: float = 60.0) -> dict[str, Any]:
+                     timeout_s: float = 60.0, secure: bool = True) -> dict[str, Any]:
     """Run ``s`` as separate processes over Zenoh and write the run directory ``out``;
-    returns its metrics document. Raises :class:`RuntimeFailure` if it fails,
+    returns its metrics document. ``secure`` (the default) protects the run's router with
+    credentials made for this run (:func:`run_keys`). Raises :class:`RuntimeFailure` if it fails,
     :class:`KeyboardInterrupt` on Ctrl-C (every child is stopped either way)."""
     if not engine.multiprocess:
         raise ConfigError("--engine", "engine", f"not a multi-process engine: {engine!r}")
     out = check_out_dir(Path(out))
     holder: dict[str, Any] = {}
     try:
-        asyncio.run(_launch(s, engine, out, argv, figures, record, rerun, timeout_s, holder))
+        with run_keys(s, secure) as kdir:
+            asyncio.run(_launch(s, engine, out, argv, figures, record, rerun, timeout_s, kdir, holder))
     finally:
         if "launch" in holder:
             holder["launch"].kill_all_now()
@@ -273,7 +350,7 @@ async def _read_ready(child: Child, timeout_s: float) -> str:
 
 
 async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figures: bool,
-                  record: bool, rerun: str | None, timeout_s: float,
+                  record: bool, rerun: str | None, timeout_s: float, kdir: Path | None,
                   holder: dict[str, Any]) -> None:
     loop = asyncio.get_running_loop()
     task = asyncio.current_task()
@@ -288,49 +365,64 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
     run = make_run_id(s.name)
     f = s.flight_formation
     mesh: Mesh | None = None
+
+    def key_arg(role: str) -> list[str]:
+        return ["--key", str(kdir / f"{role}.json5")] if kdir is not None else []
+
     with staging(out) as st:
         tmp = st.tmp
         logs = tmp / "logs"
         logs.mkdir()
         launch = Launch(run, logs)
+        if s.faults is not None:
+            sched = s.faults.process_schedule(s.dt_s, n_ticks(s))
+            launch.plan = sorted((k, op, uid) for k, evs in sched.items() for op, uid in evs)
+            launch.slack_ticks = math.ceil(1.0 / s.dt_s) + 2
         holder["launch"] = launch
         try:
             deadline = loop.time() + timeout_s
-            router = await launch.spawn("router", "router",
-                                        ["router", "--listen", "tcp/127.0.0.1:0"],
+            sec = ["--secure", str(kdir)] if kdir is not None else ["--insecure"]
+            router = await launch.spawn("router", "router", ["router", "--listen", "tcp/127.0.0.1:0", *sec],
                                         stdout=asyncio.subprocess.PIPE)
             endpoint = await _read_ready(router, timeout_s)
-            log.info("run %s: router at %s", run, endpoint)
+            if kdir is not None:
+                log.info("run %s: router at %s (secured; monitor: swarm monitor --connect %s --key %s)",
+                         run, endpoint, endpoint, kdir / "monitor.json5")
+            else:
+                log.warning("run %s: router at %s, INSECURE (--insecure): anyone who reaches it can "
+                            "join and steer the swarm", run, endpoint)
             keys = Keys(run)
-            mesh = Mesh.open(keys, loop, connect=[endpoint])
+            mesh = Mesh.open(keys, loop, connect=[endpoint],
+                             key=load_key(kdir / "launcher.json5") if kdir is not None else None)
             mesh.watch_liveliness(keys.alive_all, launch.on_alive)
+            mesh.subscribe(keys.tick, launch.on_tick)
             scen = tmp / ".scenario.json"
             resolved_scenario_file(scen, s, argv)
             result = tmp / ".result"
             wargs = ["world", str(scen), "--connect", endpoint, "--engine", engine.value, "--run", run,
-                     "--out", str(result), "--timeout-s", f"{timeout_s + 5:g}"]
+                     "--out", str(result), "--timeout-s", f"{timeout_s + 5:g}", *key_arg("world")]
             if not figures:
                 wargs.append("--no-figures")
             if not record:
                 wargs.append("--no-record")
             await launch.spawn("world", "world", wargs)
             if rerun is not None:
-                await _start_monitor(launch, endpoint, rerun, tmp, deadline)
+                await _start_monitor(launch, endpoint, rerun, tmp, deadline, key_arg("monitor"))
             def agent_args(uid: int) -> list[str]:
                 return ["agent", "--id", str(uid), "--connect", endpoint, "--run", run,
-                        "--timeout-s", f"{timeout_s + 5:g}"]
+                        "--timeout-s", f"{timeout_s + 5:g}", *key_arg(uav_role(uid))]
 
             launch.agent_args = agent_args
             mesh.queryable(keys.launcher_all, launch.on_process_query)
             for uid in f.ids:
                 await launch.spawn(f"agent-{uid}", "agent", agent_args(int(uid)), uav=int(uid))
             await _wait_up(launch, f.ids, deadline)
-            await _wait_world(launch, s, engine)
+            await _wait_world(launch, s, engine, out)
             await _wait_agents(launch)
             mesh.close()
             mesh = None
             await launch.stop()
-            bad = launch.failure()
+            bad = launch.failure(world_ok=True)
             if bad is not None:
                 raise RuntimeFailure(f"{bad.name} {describe_exit(bad.rc)}; tail of "
                                      f"logs/{bad.log_path.name}:\n{tail(bad.log_path)}")
@@ -351,12 +443,19 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
                 raise Interrupted(terminated[0]) from None
             if not isinstance(e, Exception):  # Ctrl-C (KeyboardInterrupt, cancellation)
                 raise
+            if isinstance(e, OSError | OutputError):  # nowhere to keep the logs either
+                raise
             failed = _failed_dir(out)  # a failure: its logs are what the user needs
-            with contextlib.suppress(OSError):
+            try:
                 shutil.copytree(logs, failed / "logs")
                 log.warning("logs kept in %s", failed)
+            except OSError as ce:
+                shutil.rmtree(failed, ignore_errors=True)
+                log.warning("could not keep the logs in %s: %s", failed, ce.strerror or ce)
+                failed = None
             if isinstance(e, RuntimeFailure):
-                raise RuntimeFailure(f"{e}\n(logs kept in {failed})") from None
+                kept = f"\n(logs kept in {failed})" if failed is not None else ""
+                raise RuntimeFailure(f"{e}{kept}") from None
             raise
         finally:
             loop.remove_signal_handler(signal.SIGTERM)
@@ -364,12 +463,12 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
 
 
 async def _start_monitor(launch: Launch, endpoint: str, mode: str, tmp: Path,
-                         deadline: float) -> None:
+                         deadline: float, key: list[str]) -> None:
     """``swarm monitor`` (Rerun live view), once the world answers its config and before
     any agent starts, so that a lockstep run is logged from its first tick."""
     await _wait_up(launch, (), deadline)  # the world alone
     save = tmp / "live.rrd" if mode == "save" else None
-    mon = await launch.spawn("monitor", "monitor", monitor_argv(endpoint, launch.run, mode, save),
+    mon = await launch.spawn("monitor", "monitor", [*monitor_argv(endpoint, launch.run, mode, save), *key],
                              stdout=asyncio.subprocess.PIPE)
     assert mon.proc.stdout is not None
     try:
@@ -405,7 +504,20 @@ async def _wait_up(launch: Launch, ids: tuple[int, ...], deadline: float) -> Non
         await launch.wait_changed(left)
 
 
-async def _wait_world(launch: Launch, s: Scenario, engine: Engine) -> None:
+def _last_error(path: Path) -> str:
+    """The world's last error line, without its log prefix (and the path of its staging
+    directory)."""
+    try:
+        lines = [ln for ln in path.read_text(errors="replace").splitlines() if " ERROR " in ln]
+    except OSError:
+        lines = []
+    if not lines:
+        return "the world could not write the run directory"
+    text = lines[-1].split(": ", 1)[-1].removesuffix("; no run directory written")
+    return text[text.index("cannot write "):] if "cannot write " in text else text
+
+
+async def _wait_world(launch: Launch, s: Scenario, engine: Engine, out: Path) -> None:
     loop = asyncio.get_running_loop()
     world = next(c for c in launch.children if c.role == "world")
     limit = s.duration_s * 1.5 + 60.0 if engine is Engine.REALTIME else max(120.0, 10.0 * s.duration_s)
@@ -421,12 +533,26 @@ async def _wait_world(launch: Launch, s: Scenario, engine: Engine) -> None:
                                  f"logs/world.log:\n{tail(world.log_path)}")
         await launch.wait_changed(left)
     launch.world_done = True
-    if world.rc != 0:
+    if world.rc == 1 and _verdict_failed(world):
+        log.error("the world ended the run with the verdict failed (see metrics.json)")
+    elif world.rc == EXIT_OUTPUT:  # a full disk, a read-only directory: one line
+        raise OutputError(f"{out}: {_last_error(world.log_path)}; no run directory written")
+    elif world.rc != 0:
         raise RuntimeFailure(f"world {describe_exit(world.rc)}; tail of logs/world.log:\n"
                              f"{tail(world.log_path)}")
     for c in launch.children:
         if c.role == "agent" and c.rc in _KILLED:
             log.info("%s %s: recorded lost by the world", c.name, describe_exit(c.rc))
+
+
+def _verdict_failed(world: Child) -> bool:
+    """The world wrote a complete run directory whose verdict is ``failed`` (its exit
+    status 1 then means that, not a crash)."""
+    try:
+        with open(world.log_path.parent.parent / ".result" / "metrics.json") as fh:
+            return bool(json.load(fh)["verdict"]["status"] == "failed")
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
 
 
 async def _wait_agents(launch: Launch) -> None:

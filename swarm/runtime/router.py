@@ -11,6 +11,7 @@ import logging
 import signal
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import psutil
 
@@ -30,24 +31,27 @@ def bound_endpoints(listen: Sequence[str]) -> list[str]:
                     if c.status == psutil.CONN_LISTEN})
     out = []
     for ep in listen:
-        if ep.endswith(":0") and ep.startswith("tcp/") and len(ports) == 1:
+        if ep.endswith(":0") and ep.startswith(("tcp/", "tls/")) and len(ports) == 1:
             out.append(f"{ep[:-2]}:{ports[0]}")
         else:
             out.append(ep)
     return out
 
 
-def run_router(listen: Sequence[str]) -> int:
+def run_router(listen: Sequence[str], *, secure: Path | None = None) -> int:
+    """Serve ``listen`` until SIGINT/SIGTERM; ``secure``: a key set's directory (its
+    credentials, access control list, size limits and TLS certificate)."""
     die_with_parent()
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
     try:
-        session = open_session(mode="router", listen=listen)
+        session = open_session(mode="router", listen=listen, secure=secure)
     except ConnectionError as e:
         log.error("%s", e)
         return 1
     try:
         eps = bound_endpoints(listen)
-        log.info("router %s listening on %s", session.zid(), ", ".join(eps))
+        log.info("router %s listening on %s (%s)", session.zid(), ", ".join(eps),
+                 f"secured by {secure}" if secure is not None else "INSECURE: anyone may join")
         print("ready " + " ".join(eps), flush=True)
         sig = signal.sigwait({signal.SIGINT, signal.SIGTERM})
         log.info("stopping on signal %d", sig)
@@ -57,4 +61,4 @@ def run_router(listen: Sequence[str]) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(run_router(sys.argv[1:] or [DEFAULT_LISTEN]))
+    sys.exit(run_router(sys.argv[1:] or [DEFAULT_LISTEN]))  # insecure: for experiments by hand

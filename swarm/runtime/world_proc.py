@@ -6,7 +6,8 @@ invalid one is counted, never raised) and every liveliness change of the agents,
 performs what :meth:`~world.node.WorldNode.poll` returns (publishing, the launcher's
 queries) and wakes the node at its :meth:`~world.node.WorldNode.timer`. At the end it
 writes the run directory in the in-process format, plus ``lost``,
-``rejected_messages`` and ``runtime``.
+``rejected_messages`` and ``runtime``, and exits with status 1 if the run's verdict is
+``failed`` (the run directory is written all the same: it says why).
 """
 
 from __future__ import annotations
@@ -23,13 +24,14 @@ from typing import Any
 
 from swarm.core.config import Scenario
 from swarm.core.enums import Engine
-from swarm.core.errors import DecodeError, RuntimeFailure
+from swarm.core.errors import ConfigError, DecodeError, OutputError, RuntimeFailure
 from swarm.core.messages import ObstaclesMsg, TickMsg, WorldPose
 from swarm.output.rundir import write_run_dir
 from swarm.runtime.lifecycle import die_with_parent, until_signal
 from swarm.wire import codec
-from swarm.wire.transport import Keys, Mesh, get_blocking
-from world.node import AskLauncher, CollectCounters, Send, WorldNode
+from swarm.wire.keys import Key
+from swarm.wire.transport import Keys, Mesh, get_blocking, liveliness_keys
+from world.node import REJECT_KINDS, AskLauncher, CollectCounters, Send, WorldNode
 from world.result import RunResult
 
 log = logging.getLogger(__name__)
@@ -45,6 +47,7 @@ class WorldOptions:
     figures: bool = True
     record: bool = True
     timeout_s: float = 60.0  # start-up: every agent's token within this
+    key: Key | None = None  # credentials for a secured router
 
 
 class WorldShell:
@@ -55,7 +58,7 @@ class WorldShell:
         self.mesh = mesh
         self.keys = mesh.keys
         self.node = WorldNode(s, s.flight_formation, opts.run, opts.engine, timeout_s=opts.timeout_s,
-                              record=True)
+                              record=True, world_id=str(mesh.session.zid()))
         lockstep = opts.engine is Engine.LOCKSTEP
         ids = self.node.ids
         # lockstep: nothing may be lost; realtime: poses drop under congestion (newest wins),
@@ -65,6 +68,7 @@ class WorldShell:
         self._pub_tick = mesh.publisher(self.keys.tick, reliable=True)
         self._wake: asyncio.Future[None] | None = None
         self._bg: set[asyncio.Task[Any]] = set()
+        self.error: BaseException | None = None
 
     # ---- handlers (event loop thread)
     def _poke(self, wake: bool) -> None:
@@ -82,6 +86,15 @@ class WorldShell:
 
     def on_alive(self, key: str, alive: bool) -> None:
         self._poke(self.node.on_alive(self.keys.parse_alive(key), alive, now=self.loop.time()))
+
+    def on_world_id(self, key: str, alive: bool) -> None:
+        self._poke(self.node.on_world_id(key.rsplit("/", 1)[-1], alive, now=self.loop.time()))
+
+    def on_error(self, e: BaseException) -> None:
+        """A handler raised: the world's logic is broken; the run fails rather than go on."""
+        log.error("the world's logic failed: %r", e, exc_info=e)
+        self.error = e
+        self._poke(True)
 
     def on_query(self, query: Any, _: None) -> None:
         try:
@@ -138,6 +151,8 @@ class WorldShell:
                 self._perform(a)
             if w0 is None and node.ticking:
                 w0 = time.perf_counter()
+            if self.error is not None:
+                raise RuntimeFailure(f"the world's logic failed: {self.error!r}")
             if node.finished:
                 break
             t = node.timer()
@@ -155,19 +170,32 @@ class WorldShell:
         log.info("%d ticks in %.2f s wall (%.1fx real time)", node.k, wall,
                  node.k * node.sim.dt / max(wall, 1e-9))
         ru = resource.getrusage(resource.RUSAGE_SELF)
+        drops = self.mesh.inbox.counts()
+        for kind, n in drops["oversize"].items():  # too large to read: rejected unread
+            node.ledger.reject(kind if kind in REJECT_KINDS else "unknown", n)
         return node.result({"wall_s": round(wall, 3),
-                            "world_cpu_s": round(ru.ru_utime + ru.ru_stime, 3)})
+                            "world_cpu_s": round(ru.ru_utime + ru.ru_stime, 3),
+                            "superseded": drops["superseded"], "queue_overflow": drops["overflow"]})
 
 
 async def _run(s: Scenario, opts: WorldOptions) -> RunResult:
     loop = asyncio.get_running_loop()
     keys = Keys(opts.run)
-    mesh = Mesh.open(keys, loop, connect=opts.connect, connect_timeout_ms=int(opts.timeout_s * 1000))
+    mesh = Mesh.open(keys, loop, connect=opts.connect, connect_timeout_ms=int(opts.timeout_s * 1000),
+                     key=opts.key)
     try:
+        others = await asyncio.to_thread(liveliness_keys, mesh.session, keys.alive_world_ids)
+        if others:  # one world per run id: refuse to start beside another
+            raise ConfigError("--run", opts.run, f"already has a world ({', '.join(others)}): "
+                              "choose another run id")
         shell = WorldShell(s, opts, mesh)
-        mesh.subscribe(keys.all, shell.on_data, remote_only=True)
+        mesh.inbox.on_error = shell.on_error
+        # lockstep: every message, in order (nothing may be lost); realtime: the newest per key
+        mesh.subscribe(keys.all, shell.on_data, remote_only=True, every=opts.engine is Engine.LOCKSTEP)
         mesh.watch_liveliness(f"{keys.prefix}/alive/uav/*", shell.on_alive)
+        mesh.watch_liveliness(keys.alive_world_ids, shell.on_world_id)
         mesh.queryable(keys.config, shell.on_query)
+        mesh.token(keys.alive_world_id(str(mesh.session.zid())))
         mesh.token(keys.alive_world)
         return await shell.run()
     finally:
@@ -192,14 +220,24 @@ async def _amain(s: Scenario, opts: WorldOptions) -> int:
     out = await asyncio.to_thread(write_result, r, opts)
     if out is not None:
         log.info("run directory written: %s", out)
-    return 0
+    v = r.extra["verdict"]
+    for why in v["reasons"]:
+        (log.error if v["status"] == "failed" else log.warning)("verdict %s: %s", v["status"], why)
+    return 1 if v["status"] == "failed" else 0
+
+
+EXIT_OUTPUT = 3  # the run directory could not be written (a full disk, ...): one line on stderr
 
 
 def run_world(s: Scenario, opts: WorldOptions) -> int:
-    """Run the world to the end of the scenario; the exit status."""
+    """Run the world to the end of the scenario; the exit status (1: the run failed,
+    :data:`EXIT_OUTPUT`: its run directory could not be written)."""
     die_with_parent()
     try:
         return asyncio.run(_amain(s, opts))
     except (RuntimeFailure, ConnectionError) as e:
         log.error("%s", e)
         return 1
+    except OutputError as e:
+        log.error("%s", e)
+        return EXIT_OUTPUT

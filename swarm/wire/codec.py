@@ -3,12 +3,16 @@
 Every message is a msgpack map ``{"v": SCHEMA_VERSION, "kind": <kind>, <field>: <value>...}``
 whose fields are exactly those of its dataclass (see docs/PROTOCOL.md for the list
 with units). :func:`encode` writes it; :func:`decode` is the only way back and
-validates everything: the payload is msgpack, a map, of this schema version and
-kind, with exactly the expected fields, each of the expected type (``int`` never
-``bool``), every number finite, and a sender id (``uav``) that matches the id in
-the key the message arrived on. Anything else raises :class:`DecodeError` naming
-the kind and the field; callers drop the message and count it. Floats are
-float64 on the wire, so values round-trip bit for bit.
+validates everything, trusting nothing: the payload is at most its kind's byte cap
+(:data:`MAX_BYTES`, checked before unpacking, which then runs under msgpack's own
+length limits), msgpack, a map, of this schema version and kind, with exactly the
+expected fields, each of the expected type (``int`` never ``bool``) and within its
+bounds (every integer in ``[0, 2**31)`` but the wall clock's ``[0, 2**63)``, every
+float finite and at most :data:`MAX_ABS` in magnitude, lists short), and a sender id
+(``uav``) that matches the id in the key the message arrived on. Anything else raises
+:class:`DecodeError` naming the kind and the field; callers drop the message and count
+it: no value this decoder accepts can make a receiver raise. Floats are float64 on the
+wire, so values round-trip bit for bit.
 """
 
 from __future__ import annotations
@@ -33,9 +37,17 @@ from swarm.core.messages import (
     WorldPose,
 )
 
-SCHEMA_VERSION = 1
-MAX_PAYLOAD_BYTES = 1 << 20  # larger payloads are rejected before unpacking
+SCHEMA_VERSION = 2
 MAX_ITEMS = 4096  # longest list (obstacles, ids, samples) accepted
+UINT_MAX = 2**31 - 1  # every integer field (ids, ticks, counts) at most this
+UINT63_MAX = 2**63 - 1  # the wall clock (ns) at most this
+MAX_ABS = 1e9  # every float at most this in magnitude (m, rad, s, m/s, ...)
+# byte caps per kind, checked before unpacking: a small multiple of the largest legal
+# message (a state is about 200 bytes; a tick lists at most MAX_ITEMS lost ids; a
+# report carries two samples of at most 2000 latencies; a config a whole formation)
+MAX_BYTES = {"state": 2048, "cmd": 2048, "pose": 2048, "obstacles": 1 << 19, "tick": 1 << 16,
+             "report": 1 << 17, "config": 1 << 19, "faults": 1 << 19}
+MAX_PAYLOAD_BYTES = max(MAX_BYTES.values())
 
 _MODES = frozenset(int(m) for m in Mode)
 
@@ -47,18 +59,27 @@ Check = Callable[[str, str, Any], Any]
 
 
 def _uint(kind: str, name: str, v: Any) -> int:
-    if type(v) is not int or v < 0:
-        raise DecodeError(kind, name, f"must be a non-negative integer, got {v!r:.40}")
+    if type(v) is not int or not 0 <= v <= UINT_MAX:
+        raise DecodeError(kind, name, f"must be an integer in [0, {UINT_MAX}], got {v!r:.40}")
+    return v
+
+
+def _u63(kind: str, name: str, v: Any) -> int:
+    if type(v) is not int or not 0 <= v <= UINT63_MAX:
+        raise DecodeError(kind, name, f"must be an integer in [0, 2**63), got {v!r:.40}")
     return v
 
 
 def _float(kind: str, name: str, v: Any) -> float:
     t = type(v)
     if t is float:
-        if v - v != 0.0:  # NaN or +-inf
-            raise DecodeError(kind, name, f"must be finite, got {v!r}")
+        if not -MAX_ABS <= v <= MAX_ABS:  # NaN, +-inf and absurd magnitudes
+            raise DecodeError(kind, name, f"must be finite and at most {MAX_ABS:g} in magnitude, "
+                              f"got {v!r}")
         return v
     if t is int:
+        if not -MAX_ABS <= v <= MAX_ABS:
+            raise DecodeError(kind, name, f"must be at most {MAX_ABS:g} in magnitude, got {v!r:.40}")
         return float(v)
     raise DecodeError(kind, name, f"must be a number, got {t.__name__}")
 
@@ -150,7 +171,7 @@ def _obstacles(kind: str, name: str, v: Any) -> tuple[dict[str, Any], ...]:
 _SPECS: dict[str, tuple[type, tuple[tuple[str, Check], ...]]] = {
     "state": (StateMsg, (("uav", _uint), ("seq", _uint), ("t_s", _float), ("x_m", _float),
                          ("y_m", _float), ("psi_rad", _float), ("a_m", _float), ("mode", _mode),
-                         ("stale", _uints), ("wall_ns", _uint))),
+                         ("stale", _uints), ("wall_ns", _u63))),
     "cmd": (CommandReport, (("uav", _uint), ("seq", _uint), ("t_s", _float),
                             ("vx_mps", _float), ("vy_mps", _float), ("w_radps", _float),
                             ("mode", _mode), ("a_m", _float),
@@ -163,9 +184,10 @@ _SPECS: dict[str, tuple[type, tuple[tuple[str, Check], ...]]] = {
     "report": (AgentReport, (("uav", _uint), ("steps", _uint), ("deadline_misses", _uint),
                              ("step_p99_ms", _float), ("cpu_s", _float), ("rss_mb", _float),
                              ("rejected", _uint), ("loop_s", _float), ("loop_cpu_s", _float),
-                             ("latency_us", _floats), ("rx_latency_us", _floats))),
+                             ("latency_us", _floats), ("rx_latency_us", _floats),
+                             ("corrupted", _uint), ("superseded", _uint))),
     "config": (RunConfig, (("run", _str), ("engine", _str), ("scenario", _map), ("source", _str),
-                           ("formation", _map), ("ids", _uints))),
+                           ("formation", _map), ("ids", _uints), ("tick", _uint))),
 }
 KINDS: tuple[str, ...] = tuple(_SPECS)
 _KIND_OF: dict[type, str] = {cls: k for k, (cls, _) in _SPECS.items()}
@@ -173,7 +195,7 @@ _NAMES = {k: frozenset(n for n, _ in fs) | {"v", "kind"} for k, (_, fs) in _SPEC
 
 # encoders: how each field's value is put on the wire (plain Python types only)
 _ENC: dict[Check, Callable[[Any], Any]] = {
-    _uint: int, _float: float, _mode: int, _bool: bool, _str: str, _map: dict,
+    _uint: int, _u63: int, _float: float, _mode: int, _bool: bool, _str: str, _map: dict,
     _uints: lambda v: [int(x) for x in v], _floats: lambda v: [float(x) for x in v],
     _obstacles: lambda v: [_enc_obstacle(o) for o in v],
 }
@@ -211,14 +233,24 @@ def encode(msg: Message) -> bytes:
     return msgpack.packb(to_wire(msg), use_bin_type=True)
 
 
+# msgpack's own length limits while unpacking, per kind (config carries a whole formation)
+_UNPACK_LIMITS = {"max_str_len": 1024, "max_bin_len": 0, "max_ext_len": 0,
+                  "max_array_len": MAX_ITEMS, "max_map_len": 64}
+_UNPACK_LIMITS_CONFIG = {"max_str_len": 1 << 20, "max_bin_len": 0, "max_ext_len": 0,
+                         "max_array_len": 1 << 17, "max_map_len": 1 << 17}
+
+
 def unpack(kind: str, payload: bytes | bytearray | memoryview) -> dict[str, Any]:
-    """Unpack and check the envelope (bytes, msgpack, map, version, kind)."""
+    """Unpack and check the envelope (bytes, at most its kind's byte cap, msgpack within
+    the kind's length limits, map, version, kind)."""
     if not isinstance(payload, bytes | bytearray | memoryview):
         raise DecodeError(kind, "payload", f"must be bytes, got {type(payload).__name__}")
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise DecodeError(kind, "payload", f"larger than {MAX_PAYLOAD_BYTES} bytes")
+    cap = MAX_BYTES.get(kind, MAX_PAYLOAD_BYTES)
+    if len(payload) > cap:
+        raise DecodeError(kind, "payload", f"{len(payload)} bytes, more than the {cap} of a {kind}")
+    limits = _UNPACK_LIMITS_CONFIG if kind == "config" else _UNPACK_LIMITS
     try:
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True, **limits)
     except Exception as e:  # msgpack raises several types (ExtraData, FormatError, ValueError, ...)
         raise DecodeError(kind, "payload", f"not msgpack ({type(e).__name__})") from None
     if type(obj) is not dict:
@@ -259,6 +291,20 @@ def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | 
         raise DecodeError(kind, "uav",
                           f"sender id {values['uav']} does not match the key's id {sender}")
     return cls(**values)
+
+
+def peek_seq(payload: bytes) -> int | None:
+    """The ``seq`` of a small message (a state), read without validating the rest; None
+    if it has none within bounds. For a receiver's inbox to rank samples by tick before
+    the full :func:`decode` (which it still runs on the one it keeps)."""
+    if len(payload) > MAX_BYTES["state"]:
+        return None
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, **_UNPACK_LIMITS)
+    except Exception:  # noqa: BLE001 - msgpack raises several types; any means no seq
+        return None
+    seq = obj.get("seq") if type(obj) is dict else None
+    return seq if type(seq) is int and 0 <= seq <= UINT_MAX else None
 
 
 # ------------------------------------------------------------------ shared by receivers

@@ -17,19 +17,26 @@ import json
 import logging
 import os
 import re
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from swarm.core.errors import ConfigError
+from swarm.wire import codec
+from swarm.wire.keys import Key, check_router_tls, diagnose_refusal, size_filter
 
 log = logging.getLogger(__name__)
 
 EXPRESS = os.environ.get("SWARM_ZENOH_EXPRESS", "0") == "1"  # for measurements
 DEFAULT_LEASE_MS = 1000  # agents: a frozen process is noticed after about 0.75 s
+MAX_WAITING_KEYS = 4096  # keys with a sample waiting for the event loop, at most
+MAX_WAITING_EVENTS = 4096  # liveliness changes and queries waiting, at most
+MAX_MESSAGE_BYTES = 1 << 20  # zenoh reassembles no larger message (1 MiB; the largest kind is 512 KiB)
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls|unixsock-stream)/.+$")
 ROOT = "swarm"
@@ -51,21 +58,39 @@ def check_endpoint(ep: str) -> str:
 
 def session_config(*, mode: str = "client", connect: Sequence[str] = (),
                    listen: Sequence[str] = (), lease_ms: int | None = None,
-                   connect_timeout_ms: int | None = None) -> zenoh.Config:
+                   connect_timeout_ms: int | None = None, key: Key | None = None,
+                   secure: Path | None = None) -> zenoh.Config:
     """An explicit zenoh config: given endpoints only, no multicast scouting, no gossip.
 
     ``lease_ms`` is this session's own lease (how fast others notice it froze);
     ``connect_timeout_ms`` makes ``zenoh.open`` wait that long for the router
-    instead of failing at once.
+    instead of failing at once. ``key`` (a client's :class:`~swarm.wire.keys.Key`) or
+    ``secure`` (a router's key set directory) start from that config fragment: the
+    credentials, the access control list, TLS.
     """
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"bad zenoh mode {mode!r}")
-    c = zenoh.Config()
+    if secure is not None:
+        d = Path(secure)
+        c = zenoh.Config.from_file(str(d / "router.json5"))
+        # the set's own files wherever the directory now is (copied, moved, mounted)
+        for where, name in (("transport/auth/usrpwd/dictionary_file", "passwords.txt"),
+                            ("transport/link/tls/listen_certificate", "router-cert.pem"),
+                            ("transport/link/tls/listen_private_key", "router-key.pem")):
+            c.insert_json5(where, json.dumps(str(d / name)))
+    elif key is not None:
+        c = key.config()
+    else:
+        c = zenoh.Config()
+        if mode == "router":  # size limits are not credentials: an insecure router has them too
+            c.insert_json5("low_pass_filter", json.dumps(size_filter()))
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
     c.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/gossip/enabled", "false")
+    # no fragmented message larger than this is reassembled (zenoh's default is 1 GiB)
+    c.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE_BYTES))
     if lease_ms is not None:
         c.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
     if connect_timeout_ms is not None:
@@ -75,14 +100,21 @@ def session_config(*, mode: str = "client", connect: Sequence[str] = (),
 
 def open_session(*, mode: str = "client", connect: Sequence[str] = (),
                  listen: Sequence[str] = (), lease_ms: int | None = None,
-                 connect_timeout_ms: int | None = None) -> zenoh.Session:
-    """``zenoh.open`` with :func:`session_config`; raises :class:`ConnectionError` if the
-    router cannot be reached."""
+                 connect_timeout_ms: int | None = None, key: Key | None = None,
+                 secure: Path | None = None) -> zenoh.Session:
+    """``zenoh.open`` with :func:`session_config`. A router that refuses the session's
+    credentials (or their absence) is a :class:`ConfigError` saying so; a router that
+    cannot be reached a :class:`ConnectionError`."""
     conf = session_config(mode=mode, connect=connect, listen=listen, lease_ms=lease_ms,
-                          connect_timeout_ms=connect_timeout_ms)
+                          connect_timeout_ms=connect_timeout_ms, key=key, secure=secure)
+    if key is not None and key.ca is not None:
+        for ep in connect:
+            check_router_tls(ep, key.ca, str(key.path))
     try:
         return zenoh.open(conf)
     except zenoh.ZError as e:
+        if mode == "client":
+            diagnose_refusal(connect, key)
         where = ", ".join([*connect, *listen]) or "(no endpoint)"
         raise ConnectionError(f"zenoh: cannot open a {mode} session on {where}: {e}") from None
 
@@ -146,6 +178,14 @@ class Keys:
     def alive_all(self) -> str:
         return f"{self.prefix}/alive/**"
 
+    def alive_world_id(self, zid: str) -> str:
+        """The token that names one world process of the run (``alive/world`` is shared)."""
+        return f"{self.prefix}/alive/world-id/{zid}"
+
+    @property
+    def alive_world_ids(self) -> str:
+        return f"{self.prefix}/alive/world-id/*"
+
     def launcher(self, op: str, uid: int) -> str:
         """The launcher's queryable of process faults: ``op`` is ``kill`` or ``restart``."""
         return f"{self.prefix}/launcher/{op}/{int(uid)}"
@@ -199,18 +239,46 @@ SampleCallback = Callable[[zenoh.Sample], None]
 
 
 class Inbox:
-    """Callback -> asyncio bridge. The callbacks it makes run on zenoh's threads and only
-    queue what they got; the handlers run on the event loop with ``(key, payload)``,
-    ``(key, payload, rx_ns)``, ``(key, alive)`` or ``(query, None)``, in arrival order."""
+    """Callback -> asyncio bridge, bounded. The callbacks it makes run on zenoh's threads and
+    only queue what they got; the handlers run on the event loop with ``(key, payload)``,
+    ``(key, payload, rx_ns)``, ``(key, alive)`` or ``(query, None)``.
 
-    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+    Trust nothing that arrives, not even its rate:
+
+    - a data sample larger than its key's byte cap (``cap(key)``) is dropped in the
+      callback, unread and uncopied, and counted (:attr:`oversize`, by kind);
+    - data samples are newest-wins per key: one waiting sample per key at most, a newer
+      one replaces it and the older is counted (:attr:`superseded`, by kind), so a flood on
+      a key costs the loop one handler call per wake-up, not one per sample; with a
+      ``rank`` (a sample's tick, read in the callback), the higher rank wins instead of the
+      later arrival, and a sample ranked None is dropped and counted (:attr:`refused`, by
+      kind), so replayed old samples cannot push out the newest real one;
+    - at most ``max_keys`` keys wait at once, and ``max_fifo`` liveliness changes and
+      queries (kept in order, none replaced); beyond, samples are dropped and counted
+      (:attr:`overflow`).
+
+    Handlers run in arrival order of the keys. A handler that raises stops nothing but
+    itself: ``on_error(exc)`` decides (the default logs)."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, *, max_keys: int = MAX_WAITING_KEYS,
+                 max_fifo: int = MAX_WAITING_EVENTS,
+                 on_error: Callable[[BaseException], None] | None = None) -> None:
         self._loop = loop
-        self._q: collections.deque[tuple[Any, ...]] = collections.deque()
+        self._lock = threading.Lock()
+        self._latest: dict[tuple[int, str], tuple[Any, ...]] = {}
+        self._order: collections.deque[tuple[int, str] | tuple[Any, ...]] = collections.deque()
+        self._fifo = 0
         self._armed = False
         self.closed = False
+        self.max_keys, self.max_fifo = max_keys, max_fifo
+        self.on_error = on_error
+        self.superseded: collections.Counter[str] = collections.Counter()
+        self.oversize: collections.Counter[str] = collections.Counter()
+        self.refused: collections.Counter[str] = collections.Counter()
+        self._ranks: dict[tuple[int, str], int] = {}
+        self.overflow = 0
 
-    def _push(self, item: tuple[Any, ...]) -> None:
-        self._q.append(item)
+    def _arm(self) -> None:  # with the lock held
         if not self._armed and not self.closed:
             self._armed = True
             try:
@@ -218,45 +286,100 @@ class Inbox:
             except RuntimeError:  # loop closed at shutdown
                 self.closed = True
 
+    def _push_latest(self, slot: tuple[int, str], item: tuple[Any, ...], rank: int | None = None) -> None:
+        with self._lock:
+            if slot in self._latest:
+                self.superseded[key_kind(slot[1])] += 1
+                if rank is not None:
+                    if rank < self._ranks[slot]:
+                        return  # the waiting one is newer: it stays
+                    self._ranks[slot] = rank
+            elif len(self._latest) >= self.max_keys:
+                self.overflow += 1
+                return
+            else:
+                self._order.append(slot)
+                if rank is not None:
+                    self._ranks[slot] = rank
+            self._latest[slot] = item
+            self._arm()
+
+    def _push(self, item: tuple[Any, ...]) -> None:
+        with self._lock:
+            if self._fifo >= self.max_fifo:
+                self.overflow += 1
+                return
+            self._fifo += 1
+            self._order.append(item)
+            self._arm()
+
     def _drain(self) -> None:
-        """Run the handlers of the items queued at wake-up only, then yield to the loop
-        (signals, timers, other tasks) and come back for any that arrived meanwhile: a
-        slow handler or a flood of samples never starves the event loop."""
-        q = self._q
-        for _ in range(len(q)):
-            fn, *args = q.popleft()
+        """Run the handlers of what waited at wake-up only, then yield to the loop (signals,
+        timers, other tasks); whatever arrives meanwhile arms the next wake-up."""
+        with self._lock:
+            order, self._order = self._order, collections.deque()
+            items = []
+            for slot in order:
+                if len(slot) == 2 and type(slot[0]) is int:  # a newest-wins key
+                    items.append(self._latest.pop(slot))  # type: ignore[arg-type]
+                    self._ranks.pop(slot, None)  # type: ignore[call-overload]
+                else:
+                    self._fifo -= 1
+                    items.append(slot)
+            self._armed = False
+        for fn, *args in items:
             try:
                 fn(*args)
-            except Exception:  # a handler bug must not kill the loop's drain
-                log.exception("handler of %s failed", args[0])
-        self._armed = False
-        if q and not self.closed:  # more arrived: re-arm (a second arm from _push is harmless)
-            self._armed = True
-            self._loop.call_soon(self._drain)
+            except Exception as e:  # noqa: BLE001 - the handler's bug is reported, not the loop's
+                if self.on_error is not None:
+                    self.on_error(e)
+                else:
+                    log.exception("handler of %s failed", args[0])
 
-    def sample_callback(self, handler: Callable[[str, bytes], None]) -> SampleCallback:
-        """A zenoh subscriber callback feeding ``handler(key, payload bytes)``."""
-        push = self._push
+    def counts(self) -> dict[str, Any]:
+        """What the bounds dropped so far (``superseded`` and ``oversize`` by kind)."""
+        with self._lock:
+            return {"superseded": dict(self.superseded), "oversize": dict(self.oversize),
+                    "refused": dict(self.refused), "overflow": self.overflow}
 
-        def cb(sample: zenoh.Sample) -> None:
-            push((handler, str(sample.key_expr), sample.payload.to_bytes()))
-
-        return cb
-
-    def timed_sample_callback(self, handler: Callable[[str, bytes, int], None]
-                              ) -> SampleCallback:
-        """Like :meth:`sample_callback`, with the wall clock (``time.time_ns()``) at which
-        the sample reached this process: ``handler(key, payload, rx_ns)``."""
-        push = self._push
+    def sample_callback(self, handler: Callable[[str, bytes], None], *, timed: bool = False,
+                        rank: Callable[[bytes], int | None] | None = None,
+                        every: bool = False) -> SampleCallback:
+        """A zenoh subscriber callback feeding ``handler(key, payload bytes)`` (with
+        ``timed``: ``handler(key, payload, rx_ns)``, the wall clock at which the sample
+        reached this process), newest-wins per key (or highest ``rank``, see the class),
+        oversized samples dropped unread. ``every``: no sample replaces another (a lockstep
+        follower needs each leader state); they wait in the bounded FIFO instead."""
+        fifo = self._push
+        push, hid, oversize, refused, lock = self._push_latest, id(handler), self.oversize, self.refused, self._lock
         now = time.time_ns
 
         def cb(sample: zenoh.Sample) -> None:
-            push((handler, str(sample.key_expr), sample.payload.to_bytes(), now()))
+            key = str(sample.key_expr)
+            payload = sample.payload
+            if len(payload) > max_bytes(key):
+                with lock:
+                    oversize[key_kind(key)] += 1
+                return
+            raw = payload.to_bytes()
+            r = None
+            if rank is not None:
+                r = rank(raw)
+                if r is None:
+                    with lock:
+                        refused[key_kind(key)] += 1
+                    return
+            if every:
+                fifo((handler, key, raw, now()) if timed else (handler, key, raw))
+            elif timed:
+                push((hid, key), (handler, key, raw, now()), r)
+            else:
+                push((hid, key), (handler, key, raw), r)
 
         return cb
 
     def liveliness_callback(self, handler: Callable[[str, bool], None]) -> SampleCallback:
-        """A liveliness subscriber callback feeding ``handler(key, alive)``."""
+        """A liveliness subscriber callback feeding ``handler(key, alive)``, in order."""
         push = self._push
         put = zenoh.SampleKind.PUT
 
@@ -276,6 +399,19 @@ class Inbox:
         return cb
 
 
+def key_kind(key: str) -> str:
+    """The message kind a key of the protocol carries (its last part: ``state``, ``cmd``,
+    ``tick``, ...), ``other`` for any other key."""
+    last = key.rsplit("/", 1)[-1]
+    return last if last in codec.MAX_BYTES else "other"
+
+
+def max_bytes(key: str) -> int:
+    """The byte cap of a sample on ``key``: its kind's (:data:`swarm.wire.codec.MAX_BYTES`);
+    any other key's samples are refused by the decoder anyway, and kept to 4 KiB here."""
+    return codec.MAX_BYTES.get(key.rsplit("/", 1)[-1], 4096)
+
+
 class Mesh:
     """One process's zenoh session and everything declared on it, undeclared in reverse
     order by :meth:`close` (a session left open with callback subscribers hangs the
@@ -289,9 +425,10 @@ class Mesh:
 
     @classmethod
     def open(cls, keys: Keys, loop: asyncio.AbstractEventLoop, *, connect: Sequence[str],
-             lease_ms: int | None = None, connect_timeout_ms: int | None = None) -> Mesh:
+             lease_ms: int | None = None, connect_timeout_ms: int | None = None,
+             key: Key | None = None) -> Mesh:
         s = open_session(mode="client", connect=connect, lease_ms=lease_ms,
-                         connect_timeout_ms=connect_timeout_ms)
+                         connect_timeout_ms=connect_timeout_ms, key=key)
         return cls(s, keys, loop)
 
     def publisher(self, key: str, *, reliable: bool, express: bool | None = None) -> zenoh.Publisher:
@@ -308,16 +445,21 @@ class Mesh:
         return pub
 
     def subscribe(self, key: str, handler: Callable[[str, bytes], None], *,
-                  remote_only: bool = False) -> zenoh.Subscriber:
+                  remote_only: bool = False, every: bool = False) -> zenoh.Subscriber:
+        """``every``: each sample reaches ``handler`` (bounded FIFO; lockstep), else the
+        newest per key (see :class:`Inbox`)."""
         kw = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
-        sub = self.session.declare_subscriber(key, self.inbox.sample_callback(handler), **kw)
+        sub = self.session.declare_subscriber(key, self.inbox.sample_callback(handler, every=every), **kw)
         self._entities.append(sub)
         return sub
 
-    def subscribe_timed(self, key: str, handler: Callable[[str, bytes, int], None]
-                        ) -> zenoh.Subscriber:
-        """:meth:`subscribe` with the arrival wall clock (ns) as a third argument."""
-        sub = self.session.declare_subscriber(key, self.inbox.timed_sample_callback(handler))
+    def subscribe_timed(self, key: str, handler: Callable[[str, bytes, int], None], *,
+                        rank: Callable[[bytes], int | None] | None = None,
+                        every: bool = False) -> zenoh.Subscriber:
+        """:meth:`subscribe` with the arrival wall clock (ns) as a third argument (``rank``
+        and ``every``: see :meth:`Inbox.sample_callback`)."""
+        cb = self.inbox.sample_callback(handler, timed=True, rank=rank, every=every)
+        sub = self.session.declare_subscriber(key, cb)
         self._entities.append(sub)
         return sub
 
@@ -350,6 +492,22 @@ class Mesh:
             self.session.close()
         except Exception:
             log.debug("session close failed", exc_info=True)
+
+
+def get_replies(session: zenoh.Session, selector: str, timeout_s: float) -> list[tuple[bytes, str]]:
+    """Blocking ``session.get``: ``(payload, replier's session id)`` of every ok reply."""
+    out = []
+    for rep in session.get(selector, timeout=timeout_s):
+        if rep.ok is not None:
+            rid = rep.replier_id
+            out.append((rep.ok.payload.to_bytes(), str(rid.zid) if rid is not None else ""))
+    return out
+
+
+def liveliness_keys(session: zenoh.Session, selector: str, timeout_s: float = 1.0) -> list[str]:
+    """Blocking liveliness ``get``: the last part of every token's key alive now."""
+    return [str(rep.ok.key_expr).rsplit("/", 1)[-1]
+            for rep in session.liveliness().get(selector, timeout=timeout_s) if rep.ok is not None]
 
 
 def get_blocking(session: zenoh.Session, selector: str, timeout_s: float) -> list[bytes]:
