@@ -11,15 +11,22 @@
 # <prefix>-h<i> with eth0 = <subnet>.<i+1>/24, a veth whose peer p<i> is a port of br0.
 # No default route, no forwarding, no address in the root namespace: the hosts reach
 # each other and nothing else. Everything runs "by hand" as in deploy/README.md:
-#   <prefix>-h0: swarm router --listen tcp/0.0.0.0:<port>       (reached as <subnet>.1)
+#   (root ns)    swarm keys KEYS --formation F --run ID        (KEYS: mktemp -d, 0700)
+#   <prefix>-h0: swarm router --listen tcp/0.0.0.0:<port> --secure KEYS (reached as <subnet>.1)
 #   <prefix>-h1: swarm world SCENARIO --connect tcp/<subnet>.1:<port> --run ID --out DIR
+#                    --key KEYS/world.json5
 #   <prefix>-hK: swarm agent --id N --connect tcp/<subnet>.1:<port> --run ID
+#                    --key KEYS/uav-N.json5
+# The key set is made for this run only (the scenario's formation, the run id) in a
+# private temporary directory ($TMPDIR), and removed on every exit. --tls: the router
+# listens on tls/0.0.0.0:<port> and is reached as tls/<subnet>.1:<port> (its certificate
+# names <subnet>.1). --insecure: no key set, router --insecure (anyone may join).
 # Start-up waits on readiness only (the router's "ready" line; the world and the agents
 # wait for each other's liveliness tokens themselves). On success the run directory
 # gets the processes' logs under logs/ and its path is the only line on stdout
 # (progress goes to stderr); on failure the logs are kept in DIR.failed/logs/. Every
-# process is stopped and every namespace removed on exit, on error and on Ctrl-C;
-# leftovers of a crashed run with the same prefix are removed first.
+# process is stopped, every namespace and the key set removed on exit, on error and on
+# Ctrl-C; leftovers of a crashed run with the same prefix are removed first.
 set -Eeuo pipefail
 
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -38,11 +45,15 @@ usage: $(basename "$0") [options] SCENARIO [world options] [-- more world option
   --prefix P            namespace name prefix (default swnet): <P>-sw, <P>-h0 ...
   --subnet A.B.C        the hosts' /24 (default 10.77.0): host i is A.B.C.<i+1>
   --port P              router port (default 7447)
+  --tls                 the router listens on tls/ (its certificate for <subnet>.1)
+  --insecure            no key set: router --insecure, no --key (anyone reaching the
+                        router could join and steer the swarm; for comparisons only)
   --python PATH         interpreter with the project installed (default \$SWARM_PYTHON,
                         else python3)
   --timeout-s S         start-up timeout of the router, world and agents (default 60)
   --run-timeout-s S     give up on the run after S s (default: from the scenario's duration)
-  --clean               remove the namespaces (and their processes) of prefix P, and exit
+  --clean               remove the namespaces (and their processes) of prefix P, and
+                        the key sets of its runs left in \$TMPDIR, and exit
   world options         --set SECTION.KEY=VALUE, --seed N, --no-figures, --no-record are
                         passed to 'swarm world' (and used to resolve the UAV ids)
 EOF
@@ -53,6 +64,7 @@ die() { say "error: $*"; exit 1; }
 
 HOSTS=3 ENGINE=lockstep OUT="" RUN="" PREFIX=swnet SUBNET=10.77.0 PORT=7447
 PY="${SWARM_PYTHON:-python3}" TIMEOUT_S=60 RUN_TIMEOUT_S="" CLEAN_ONLY=0 SCENARIO=""
+TLS=0 INSECURE=0
 WORLD_ARGS=()
 need() { [[ $# -ge 2 && -n "$2" ]] || die "$1 needs a value"; }
 while [[ $# -gt 0 ]]; do
@@ -68,6 +80,8 @@ while [[ $# -gt 0 ]]; do
         --python) need "$@"; PY=$2; shift 2 ;;
         --timeout-s) need "$@"; TIMEOUT_S=$2; shift 2 ;;
         --run-timeout-s) need "$@"; RUN_TIMEOUT_S=$2; shift 2 ;;
+        --tls) TLS=1; shift ;;
+        --insecure) INSECURE=1; shift ;;
         --clean) CLEAN_ONLY=1; shift ;;
         --set|--seed) need "$@"; WORLD_ARGS+=("$1" "$2"); shift 2 ;;
         --no-figures|--no-record) WORLD_ARGS+=("$1"); shift ;;
@@ -85,7 +99,8 @@ ip netns list >/dev/null 2>&1 || die "'ip netns' is unavailable"
 
 SW="$PREFIX-sw"
 declare -A PIDS=()      # name -> pid of a process this script started
-LOGS="" DONE=0 TIMER="" LOCKED=0 MAIN_PID=$$
+LOGS="" DONE=0 TIMER="" LOCKED=0 MAIN_PID=$$ KEYS=""
+KEYS_TMP="$(realpath -m "${TMPDIR:-/tmp}")" KEYS_NAME="swarm-netns-$PREFIX-keys"  # KEYS: mktemp -d there
 
 # ------------------------------------------------------------------ teardown
 ours() {  # the namespaces of this prefix, leftovers included
@@ -143,14 +158,28 @@ stop_children() {  # the world first, then the agents, the router last; reap the
 }
 
 teardown_netns() {  # idempotent: kill what still runs in our namespaces, delete them
-    local ns pids
+    local ns pids=()
     for ns in $(ours); do
-        pids=$(ip netns pids "$ns" 2>/dev/null || true)
-        if [[ -n "$pids" ]]; then
-            # shellcheck disable=SC2086
-            signal_pids TERM $pids; wait_gone 5 $pids; signal_pids KILL $pids; wait_gone 5 $pids
+        mapfile -t pids < <(ip netns pids "$ns" 2>/dev/null || true)
+        if [[ ${#pids[@]} -gt 0 ]]; then
+            signal_pids TERM "${pids[@]}"; wait_gone 5 "${pids[@]}"
+            signal_pids KILL "${pids[@]}"; wait_gone 5 "${pids[@]}"
         fi
         ip netns del "$ns" 2>/dev/null || say "warning: could not delete namespace $ns"
+    done
+}
+
+remove_keys() {  # the run's key set (its processes are stopped first)
+    if [[ -n "$KEYS" ]]; then
+        rm -rf -- "$KEYS" || say "warning: could not remove the key set $KEYS"
+        KEYS=""
+    fi
+}
+
+remove_stale_keys() {  # key sets of earlier runs of this prefix killed before their clean-up
+    local d
+    for d in "$KEYS_TMP/$KEYS_NAME".*; do
+        if [[ -d "$d" && ! -L "$d" ]]; then say "removing the key set of an earlier run: $d"; rm -rf -- "$d"; fi
     done
 }
 
@@ -167,6 +196,7 @@ on_exit() {
     trap '' INT TERM HUP  # a second Ctrl-C must not cut the clean-up short
     set +e
     stop_children
+    remove_keys
     if [[ $LOCKED -eq 1 ]]; then  # never touch the namespaces of a run that holds the lock
         teardown_netns
         [[ -z "$(ours)" ]] || say "warning: namespaces left: $(ours | tr '\n' ' ')"
@@ -194,6 +224,7 @@ LOCKED=1
 if [[ $CLEAN_ONLY -eq 1 ]]; then
     left=$(ours | tr '\n' ' ')
     teardown_netns
+    remove_stale_keys
     say "removed: ${left:-nothing}"
     DONE=1
     exit 0
@@ -207,26 +238,35 @@ fi
    && ${BASH_REMATCH[2]} -le 255 ]] || die "--subnet must be a private 10.X.Y (a /24 in the namespaces)"
 [[ "$TIMEOUT_S" =~ ^[0-9]+(\.[0-9]*)?$ && ${TIMEOUT_S%.*} -ge 1 ]] || die "bad --timeout-s $TIMEOUT_S"
 [[ "$PORT" =~ ^[0-9]+$ && $PORT -ge 1 && $PORT -le 65535 ]] || die "bad --port $PORT"
+[[ $TLS -eq 0 || $INSECURE -eq 0 ]] || die "--tls needs the key set: not with --insecure"
 command -v "$PY" >/dev/null || die "no python at $PY (use --python or SWARM_PYTHON)"
 PY="$(command -v "$PY")"
 export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 
-# resolve the scenario as the world will (same parser, same overrides): its ids and length
-read -r DURATION IDS < <("$PY" - "$SCENARIO" "${WORLD_ARGS[@]}" <<'PYEOF'
+# resolve the scenario as the world will (same parser, same overrides): its length and
+# ids, and its formation as 'swarm keys --formation' takes it (a built-in name, 'v:K' or
+# the formation file's absolute path)
+{ read -r DURATION IDS && IFS= read -r FORMATION; } < <("$PY" - "$SCENARIO" "${WORLD_ARGS[@]}" <<'PYEOF'
 import sys
+from pathlib import Path
 from swarm.cli import build_parser
 from swarm.core.errors import SwarmError
+from swarm.core.formation import builtin_formations
 from swarm.runtime.commands import load_world_scenario
 try:
     args = build_parser().parse_args(["world", sys.argv[1], "--connect", "tcp/127.0.0.1:1",
                                       *sys.argv[2:]])
     s, _ = load_world_scenario(args)
+    ref = s.formation
+    if not (ref.startswith("v:") or ref in builtin_formations()):
+        ref = str((Path(s.base_dir) / ref).resolve())
     print(s.duration_s, *[int(i) for i in s.flight_formation.ids])
+    print(ref)
 except SwarmError as e:
     sys.exit(f"netns: {e}")
 PYEOF
 ) || true
-[[ -n "${IDS:-}" ]] || { DONE=1; die "cannot resolve scenario $SCENARIO"; }
+[[ -n "${IDS:-}" && -n "${FORMATION:-}" ]] || { DONE=1; die "cannot resolve scenario $SCENARIO"; }
 read -ra IDS <<<"$IDS"
 
 SAFE_NAME="$(basename "$SCENARIO" .toml | tr -c 'A-Za-z0-9_.\n-' '-')"
@@ -244,6 +284,24 @@ fi
 
 [[ "$RUN_TIMEOUT_S" =~ ^[0-9]+(\.[0-9]*)?$ ]] || die "bad --run-timeout-s $RUN_TIMEOUT_S"
 RUN_TIMEOUT_S=${RUN_TIMEOUT_S%.*}
+
+# ------------------------------------------------------------------ the key set
+remove_stale_keys
+if [[ $INSECURE -eq 1 ]]; then
+    say "INSECURE (--insecure): no key set; anyone reaching the router could join the run"
+    ROUTER_SEC=(--insecure)
+else
+    # mktemp -d: a new directory, mode 0700, that only this run uses
+    [[ -d "$KEYS_TMP" ]] || die "no temporary directory $KEYS_TMP (TMPDIR)"
+    KEYS=$(mktemp -d "$KEYS_TMP/$KEYS_NAME.XXXXXXXX")
+    chmod 700 "$KEYS"
+    SANS=()
+    [[ $TLS -eq 0 ]] || SANS=(--san "$SUBNET.1")
+    "$PY" -m swarm keys "$KEYS" --formation "$FORMATION" --run "$RUN" "${SANS[@]}" >/dev/null \
+        || die "cannot make the key set (swarm keys $KEYS --formation $FORMATION --run $RUN)"
+    say "key set for formation $FORMATION, run $RUN in $KEYS"
+    ROUTER_SEC=(--secure "$KEYS")
+fi
 
 # ------------------------------------------------------------------ the network
 LEFT=$(ours | tr '\n' ' ')
@@ -264,7 +322,9 @@ for ((i = 0; i < HOSTS; i++)); do
     ip -n "$ns" addr add "$SUBNET.$((i + 1))/24" dev eth0
     ip -n "$ns" link set eth0 up
 done
-ROUTER_EP="tcp/$SUBNET.1:$PORT"
+PROTO=tcp
+[[ $TLS -eq 0 ]] || PROTO=tls
+ROUTER_EP="$PROTO/$SUBNET.1:$PORT"
 
 # ------------------------------------------------------------------ the processes
 LOGS="${OUT}.netns-logs"
@@ -285,7 +345,7 @@ start() {  # start NAME NAMESPACE SWARM-ARGS...: one 'python -m swarm ...' in a 
 
 tail_log() { tail -n 25 "$LOGS/$1.log" 2>/dev/null | sed 's/^/    /' >&2 || true; }
 
-start router "$PREFIX-h0" router --listen "tcp/0.0.0.0:$PORT"  # as on a real host
+start router "$PREFIX-h0" router --listen "$PROTO/0.0.0.0:$PORT" "${ROUTER_SEC[@]}"  # as on a real host
 deadline=$((SECONDS + ${TIMEOUT_S%.*}))
 until grep -q '^ready ' "$LOGS/router.log" 2>/dev/null; do
     if ! live "${PIDS[router]}"; then
@@ -297,13 +357,18 @@ until grep -q '^ready ' "$LOGS/router.log" 2>/dev/null; do
 done
 say "router on $ROUTER_EP in $PREFIX-h0"
 
+key=()
+[[ -z "$KEYS" ]] || key=(--key "$KEYS/world.json5")
 start world "$PREFIX-h1" world "$SCENARIO" --connect "$ROUTER_EP" --engine "$ENGINE" \
-    --run "$RUN" --out "$OUT" --timeout-s "$((${TIMEOUT_S%.*} + 5))" "${WORLD_ARGS[@]}"
+    --run "$RUN" --out "$OUT" --timeout-s "$((${TIMEOUT_S%.*} + 5))" "${key[@]}" \
+    "${WORLD_ARGS[@]}"
 AGENT_HOSTS=$((HOSTS - 2))
 for k in "${!IDS[@]}"; do
     uid=${IDS[$k]}
+    key=()
+    [[ -z "$KEYS" ]] || key=(--key "$KEYS/uav-$uid.json5")  # its own key only
     start "agent-$uid" "$PREFIX-h$((2 + k % AGENT_HOSTS))" agent --id "$uid" \
-        --connect "$ROUTER_EP" --run "$RUN" --timeout-s "$TIMEOUT_S"
+        --connect "$ROUTER_EP" --run "$RUN" --timeout-s "$TIMEOUT_S" "${key[@]}"
 done
 say "run $RUN ($ENGINE): world in $PREFIX-h1, ${#IDS[@]} agents on hosts 2..$((HOSTS - 1))"
 
@@ -388,6 +453,7 @@ while [[ -n "$(agents_left)" ]]; do
 done
 
 stop_children  # the router, and any straggler
+remove_keys
 mv "$LOGS" "$OUT/logs"
 LOGS=""
 DONE=1

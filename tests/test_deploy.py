@@ -1,8 +1,11 @@
 """deploy/netns.sh: a swarm across network namespaces ("hosts") of this machine.
 
 Root only (network namespaces); skipped otherwise. The run across three namespaces
-(router, world, agents) must equal the in-process engine to 1e-9 m, and nothing may
-be left behind: no namespace, no process, neither after a run nor after a Ctrl-C.
+(router, world, agents) is secured by default (a key set made for the run, router
+``--secure``, each process its own ``--key``); it must equal the in-process engine to
+1e-9 m, and nothing may be left behind: no namespace, no process, no key set (the script
+makes it with ``mktemp -d`` in ``$TMPDIR``, here a directory of the test's own), neither
+after a run nor after a Ctrl-C. ``--insecure`` and ``--tls`` fly too.
 Waits are on conditions (a line on stderr, a log line, process exit), never sleeps.
 """
 
@@ -35,7 +38,7 @@ IDS = list(range(1, 8))
 def router_port(k: int) -> int:
     """The router's port in test k: inside the namespaces any port is free, but a distinct
     one per test (and test process) makes its endpoint a marker of its processes."""
-    return 20000 + (os.getpid() % 10000) * 2 + k
+    return 20000 + (os.getpid() % 10000) * 4 + k  # k: 0..3
 
 
 def _netns_unavailable() -> str | None:
@@ -88,10 +91,24 @@ def swarm_processes(*markers: str) -> list[str]:
     return found
 
 
-def netns_cmd(prefix: str, port: int, out: Path, run: str, *args: str) -> list[str]:
+def netns_cmd(prefix: str, port: int, out: Path, run: str, *args: str,
+              opts: tuple[str, ...] = ()) -> list[str]:
     return [str(SCRIPT), "--hosts", "3", "--prefix", prefix, "--port", str(port),
-            "--python", sys.executable, "--out", str(out), "--run", run, SCENARIO,
+            "--python", sys.executable, "--out", str(out), "--run", run, *opts, SCENARIO,
             "--no-figures", "--no-record", *args]
+
+
+def tmp_env(tmp: Path) -> dict[str, str]:
+    """The script's environment with ``$TMPDIR`` (where mktemp makes the key set) ``tmp``."""
+    tmp.mkdir(mode=0o700, exist_ok=True)
+    return {**os.environ, "TMPDIR": str(tmp)}
+
+
+def world_key(out: Path) -> Path:
+    """The world's ``--key`` file, from the command line in ``run.json``."""
+    command = json.loads((out / "run.json").read_text())["command"]
+    assert "--key" in command, command
+    return Path(command[command.index("--key") + 1])
 
 
 def read_stderr_until(proc: subprocess.Popen[bytes], needle: str, timeout_s: float) -> str:
@@ -131,8 +148,9 @@ def test_netns_lockstep_equals_inprocess(prefix: str, tmp_path: Path) -> None:
         out = tmp_path / "run"
         run = f"deploytest-{os.getpid()}"
         port = router_port(0)
+        tmp = tmp_path / "tmp"
         res = subprocess.run(netns_cmd(prefix, port, out, run, *dur), capture_output=True,
-                             text=True, timeout=600)
+                             text=True, timeout=600, env=tmp_env(tmp))
         assert res.returncode == 0, res.stderr
         assert "removing leftovers of an earlier run" in res.stderr
         squatter.wait(timeout=30)  # killed by the script's clean-up
@@ -147,7 +165,14 @@ def test_netns_lockstep_equals_inprocess(prefix: str, tmp_path: Path) -> None:
              "logs/router.log", "logs/world.log", *(f"logs/agent-{i}.log" for i in IDS)]
     for f in files:
         assert (out / f).is_file(), f
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ref", "run"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ref", "run", "tmp"]
+
+    # secured: a key set made for this run in $TMPDIR, used by all, and removed at the end
+    key = world_key(out)
+    assert key.name == "world.json5" and key.parent.parent == tmp
+    assert f"key set for formation hexagon, run {run} in {key.parent}" in res.stderr
+    assert f"(secured by {key.parent})" in (out / "logs" / "router.log").read_text()
+    assert list(tmp.iterdir()) == []  # no key set left behind
 
     # who ran where: router, world and agents on three hosts, over the namespaces' bridge
     with open(out / "logs" / "hosts.tsv") as fh:
@@ -178,9 +203,10 @@ def test_netns_ctrl_c_tears_down(prefix: str, tmp_path: Path) -> None:
     out = tmp_path / "run"
     run = f"deploytest-int-{os.getpid()}"
     port = router_port(1)
+    tmp = tmp_path / "tmp"
     proc = subprocess.Popen(netns_cmd(prefix, port, out, run, "--set", "duration_s=120"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0,
-                            start_new_session=True)
+                            start_new_session=True, env=tmp_env(tmp))
     err = b""
     try:
         head = read_stderr_until(proc, "agents on hosts", 120)
@@ -190,6 +216,9 @@ def test_netns_ctrl_c_tears_down(prefix: str, tmp_path: Path) -> None:
                  "the world's first tick")
         assert len(namespaces(prefix)) == 4  # 3 hosts and the switch
         assert len(swarm_processes(run)) == 1 + len(IDS)
+        (keys,) = tmp.iterdir()  # the run's key set, private
+        assert keys.is_dir() and keys.stat().st_mode & 0o777 == 0o700
+        assert (keys / "keys.json").is_file() and (keys / "uav-7.json5").is_file()
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
         _, err = proc.communicate(timeout=60)
     finally:
@@ -202,4 +231,34 @@ def test_netns_ctrl_c_tears_down(prefix: str, tmp_path: Path) -> None:
     assert not out.exists() and not Path(f"{out}.netns-logs").exists()
     assert (tmp_path / "run.failed" / "logs" / "world.log").is_file()
     assert namespaces(prefix) == set()
+    assert list(tmp.iterdir()) == []  # the key set is removed on Ctrl-C too
     assert swarm_processes(run, f"tcp/10.77.0.1:{port}", str(out)) == []
+
+
+@pytest.mark.parametrize("mode", ["--insecure", "--tls"])
+def test_netns_insecure_and_tls(prefix: str, tmp_path: Path, mode: str) -> None:
+    """``--insecure``: no key set, the router serves anyone; ``--tls``: secured, over TLS
+    (the router's certificate names its address in the namespaces)."""
+    out = tmp_path / "run"
+    run = f"deploytest-{mode[2:]}-{os.getpid()}"
+    port = router_port(2 if mode == "--insecure" else 3)
+    tmp = tmp_path / "tmp"
+    res = subprocess.run(netns_cmd(prefix, port, out, run, "--set", "duration_s=3", opts=(mode,)),
+                         capture_output=True, text=True, timeout=600, env=tmp_env(tmp))
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip().splitlines() == [str(out)]
+    router_log = (out / "logs" / "router.log").read_text()
+    command = json.loads((out / "run.json").read_text())["command"]
+    if mode == "--insecure":
+        assert "INSECURE (--insecure)" in res.stderr
+        assert "(INSECURE: anyone may join)" in router_log
+        assert "--key" not in command
+        assert f"tcp/10.77.0.1:{port}" in command
+    else:
+        assert f"listening on tls/0.0.0.0:{port} (secured by {world_key(out).parent})" in router_log
+        assert f"tls/10.77.0.1:{port}" in command
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["n_uav"] == len(IDS) and m["lost"] == [] and not any(m["rejected_messages"].values())
+    assert list(tmp.iterdir()) == []
+    assert namespaces(prefix) == set()
+    assert swarm_processes(run, str(out)) == []
