@@ -105,9 +105,9 @@ def swarm_run(out: Path, scenario: str, engine: str, *sets: str, timeout_s: floa
             p.kill()
     wall = time.perf_counter() - t0
     procs = sampler.close()
-    if p.returncode != 0:
+    if p.returncode != 0 and not (p.returncode == 1 and (out / "metrics.json").exists()):
         raise RuntimeError(f"swarm run failed ({p.returncode}):\n{err[-3000:]}")
-    return json.loads((out / "metrics.json").read_text()), wall, procs
+    return json.loads((out / "metrics.json").read_text()), wall, procs  # verdict failed: still measured
 
 
 # ------------------------------------------------------------------ bare zenoh
@@ -195,9 +195,11 @@ def wait_first_tick(endpoint: str, timeout_s: float = 120.0) -> None:
 
 
 def bench_latency(tmp: Path, duration_s: float, rep: int = 0) -> dict[str, Any]:
-    """A realtime v-straight run and, through its router during the run, a bare pair."""
+    """A realtime v-straight run and, through its router during the run, a bare pair
+    (the run is ``--insecure`` so that the bare pair can join its router; the secured
+    runs of the sweep and of lockstep pay the access control list's checks)."""
     out = tmp / f"latency-{rep}"
-    cmd = [sys.executable, "-m", "swarm", "run", "v-straight", "--engine", "realtime", "--out",
+    cmd = [sys.executable, "-m", "swarm", "run", "v-straight", "--engine", "realtime", "--insecure", "--out",
            str(out), "--no-figures", "--no-record", "--quiet", "--set", f"duration_s={duration_s}"]
     p = subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -257,7 +259,7 @@ def bench_scale(tmp: Path, ns: list[int], duration_s: float) -> list[dict[str, A
         rss = [a["rss_mb"] for a in ag.values()]
         host_cpu = sum(c for c, _ in procs.values())
         row = {
-            "n": n, "reported": len(ag), "deadlines_met": round(met, 5),
+            "n": n, "reported": len(ag), "deadlines_met": round(met, 5), "verdict": m["verdict"],
             "worst_agent_met": round(worst, 5), "ok": met >= 0.99 and len(ag) == n,
             "agent_cpu_pct_mean": round(statistics.mean(cpu), 2) if cpu else None,
             "agent_rss_mb_mean": round(statistics.mean(rss), 1) if rss else None,

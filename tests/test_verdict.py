@@ -187,3 +187,42 @@ def test_agents_leave_a_world_with_another_identity_and_the_run_fails(router: st
     assert m["verdict"]["status"] == "failed"
     assert any("a second world on the run id (ffffffff" in r for r in m["verdict"]["reasons"])
     assert "verdict failed" in (tmp_path / "world.log").read_text()
+
+
+def test_the_world_waits_for_reports_while_their_agents_are_up_and_no_longer() -> None:
+    s = load_scenario("v-straight", ["duration_s=0.2"])
+    bus = FakeBus(s, 0)
+    w = bus.world
+    # fly to the end without the FakeBus's own reports
+    while not w.finished_ticks:
+        for a in w.poll(bus.now):
+            bus._perform(a)
+        bus._agents_step()
+    for uid in (1, 2, 3):
+        w.on_message("report", rep(uid), now=bus.now)
+    assert not w.finished and w.timer() == pytest.approx(bus.now + 20.0)  # 4 and 5 are still up
+    w.on_message("report", rep(4), now=bus.now)
+    w.on_alive(5, False, now=bus.now)  # 5 leaves: its report may still be on its way
+    assert w.timer() == pytest.approx(bus.now + 1.0)
+    w.poll(bus.now + 0.5)
+    assert not w.finished
+    w.poll(bus.now + 1.0)  # none came: nothing more to wait for
+    assert w.finished
+    v = w.result({}).extra["verdict"]
+    assert v == {"status": "failed", "reasons": ["no end-of-run report from uav 5"]}
+
+
+def test_a_report_overtaken_by_its_agents_token_still_counts() -> None:
+    s = load_scenario("v-straight", ["duration_s=0.2"])
+    bus = FakeBus(s, 0)
+    w = bus.world
+    while not w.finished_ticks:
+        for a in w.poll(bus.now):
+            bus._perform(a)
+        bus._agents_step()
+    for uid in (1, 2, 3, 4):
+        w.on_message("report", rep(uid), now=bus.now)
+    w.on_alive(5, False, now=bus.now)  # its token's end came first
+    assert w.on_message("report", rep(5), now=bus.now + 0.3)  # then its report: all in
+    w.poll(bus.now + 0.3)
+    assert w.finished and w.result({}).extra["verdict"]["status"] == "ok"

@@ -17,7 +17,8 @@ Two clocks (docs/PROTOCOL.md, "The two clocks"):
 - realtime: tick k at ``t0 + k dt`` of the shell's clock, on the newest commands.
 
 After the last tick: the agents' fault-layer counters (if the run has faults), the
-``done`` tick, and the agents' reports (at most ``REPORT_WAIT_S``). The tick itself,
+``done`` tick, and the reports of the agents still up (at most ``REPORT_WAIT_MAX_S``;
+an agent whose token goes without one is not waited for). The tick itself,
 lost UAVs, stale links and the metrics are :mod:`world.tick`'s and
 :mod:`world.ledger`'s, shared with the in-process engine.
 """
@@ -54,7 +55,9 @@ log = logging.getLogger(__name__)
 
 REJECT_KINDS = ("state", "cmd", "pose", "obstacles", "tick", "report", "unknown")
 RESEND_S = 1.0  # lockstep: send tick k again if a live agent has not answered after this
-REPORT_WAIT_S = 3.0  # wait this long for the agents' end-of-run reports
+REPORT_WAIT_S = 3.0  # the fault counters' query waits this long
+REPORT_WAIT_MAX_S = 20.0  # reports: wait for every agent still up at most this long (a loaded host)
+LEFT_GRACE_S = 1.0  # and for the report of one whose token went (a token's end overtakes data)
 KILL_WAIT_S = 5.0  # lockstep: wait this long for the launcher's SIGKILL of a process fault
 WARN_FIRST = 20  # log the first rejections, then every 1000th
 
@@ -113,6 +116,7 @@ class WorldNode:
         self.index = self.ledger.index
         self.up: set[int] = set()
         self.reports: dict[int, AgentReport] = {}
+        self._left: dict[int, float] = {}  # agent -> when its token went after the last tick
         self.cmd = np.zeros((n, 3))
         self.mode = np.full(n, int(Mode.WAITING), dtype=int)
         self.mode[f.root] = int(Mode.LEADER)
@@ -194,7 +198,7 @@ class WorldNode:
                 self.on_reject("report", f"report of uav {msg.uav} before the end or twice")
                 return False
             self.reports[msg.uav] = msg
-            return self._stage == _REPORTS and self._reports_in()
+            return self._stage == _REPORTS and self._reports_in(now)
         elif kind == "tick":
             self.on_world_id("a second tick publisher", True, now=now)
         return False
@@ -248,6 +252,8 @@ class WorldNode:
         if uid in self.up and uid not in self.ledger.lost and not self.finished_ticks:
             self._mark_lost(uid, now)
             return True
+        if self.finished_ticks:  # its report may still be on its way (tokens overtake data)
+            self._left.setdefault(uid, now)
         return False
 
     def on_launcher_reply(self, op: str, uid: int, ok: bool, *, now: float) -> bool:
@@ -391,6 +397,9 @@ class WorldNode:
             return self._start_deadline
         if self._stage == _PUBLISH and not self.lockstep and self._t0 is not None:
             return self._t0 + self.k * self.sim.dt
+        if self._stage == _REPORTS and self._wait_until is not None:
+            ends = [self._left[u] + LEFT_GRACE_S for u in self._pending_reports() if u in self._left]
+            return min([self._wait_until, *ends])
         return self._wait_until
 
     def poll(self, now: float) -> list[Action]:
@@ -472,7 +481,7 @@ class WorldNode:
         if st == _COLLECT:
             return False  # the shell calls counters_collected
         if st == _REPORTS:
-            if self._reports_in() or (self._wait_until is not None and now >= self._wait_until):
+            if self._reports_in(now) or (self._wait_until is not None and now >= self._wait_until):
                 missing = [u for u in self.ids if u not in self.reports and u not in self.ledger.lost]
                 if missing:
                     log.warning("no end-of-run report from %s", missing)
@@ -552,11 +561,16 @@ class WorldNode:
     def _send_done(self, now: float) -> None:
         self.finished_ticks = True
         self._out.append(Send(self._tick_msg(done=True)))
-        self._wait_until = now + REPORT_WAIT_S
+        self._wait_until = now + REPORT_WAIT_MAX_S
         self._stage = _REPORTS
 
-    def _reports_in(self) -> bool:
-        return all(u in self.reports or u in self.ledger.lost for u in self.ids)
+    def _pending_reports(self) -> list[int]:
+        return [u for u in self.ids if u not in self.reports and u not in self.ledger.lost]
+
+    def _reports_in(self, now: float) -> bool:
+        """Every UAV reported, is held lost, or left ``LEFT_GRACE_S`` ago without a report
+        (which the verdict then names): nothing more to wait for."""
+        return all(u in self._left and now >= self._left[u] + LEFT_GRACE_S for u in self._pending_reports())
 
     # ------------------------------------------------------------ result
     def result(self, runtime: dict[str, Any]) -> RunResult:

@@ -29,6 +29,8 @@ from swarm.wire.transport import DEFAULT_LEASE_MS, Keys, Mesh, get_replies
 
 log = logging.getLogger(__name__)
 
+REPORT_LINGER_S = 10.0  # after its report, an agent waits at most this long for the world to leave
+
 
 # ------------------------------------------------------------------ the asyncio shell
 @dataclass
@@ -52,6 +54,7 @@ class AgentShell:
         self.mesh: Mesh | None = None
         self.finished = asyncio.Event()
         self.world_up = asyncio.Event()
+        self.world_left = asyncio.Event()  # the world's token went (for whatever reason)
         self.world_gone = False
         self.held_lost = False  # the world's tick lists this UAV as lost
         self.exit_reason = ""
@@ -103,7 +106,9 @@ class AgentShell:
             return
         if alive:
             self.world_up.set()
-        elif self.world_up.is_set() and not (self.node and self.node.done):
+            return
+        self.world_left.set()
+        if self.world_up.is_set() and not (self.node and self.node.done):
             self.world_gone = True
             self.exit_reason = "the world's liveliness token is gone"
             self.finished.set()
@@ -301,6 +306,11 @@ class AgentShell:
                 return 0
             rep = self.report()
             self._pub_report.put(codec.encode(rep))
+            # stay until the world leaves (it does once every report is in): closing the
+            # session at once could drop the report still queued, and the token's end
+            # would overtake it
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.world_left.wait(), REPORT_LINGER_S)
             log.info("done: %d steps, %d deadline misses, step p99 %.3f ms, cpu %.2f s, "
                      "rss %.1f MiB, %d rejected %s, %d corrupted, %d superseded", rep.steps,
                      rep.deadline_misses, rep.step_p99_ms, rep.cpu_s, rep.rss_mb, rep.rejected,
