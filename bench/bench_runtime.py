@@ -9,7 +9,9 @@
    The sweep stops at the first N that fails (bounded in time).
 3. Lockstep wall time of hex-straight (40 s simulated) against real time.
 
-The latency and lockstep measurements repeat ``--reps`` times (median and range in
+Lockstep is measured secured (the default) and ``--insecure`` alternately, so that
+the cost of the access control list is in the same run. The latency and lockstep
+measurements repeat ``--reps`` times (median and range in
 the table); the sweep runs once. Prints a markdown table and writes
 bench/results/runtime.json.
 
@@ -277,8 +279,10 @@ def bench_scale(tmp: Path, ns: list[int], duration_s: float) -> list[dict[str, A
     return rows
 
 
-def bench_lockstep(tmp: Path, scenario: str = "hex-straight", rep: int = 0) -> dict[str, Any]:
-    m, wall, procs = swarm_run(tmp / f"lockstep-{rep}", scenario, "lockstep")
+def bench_lockstep(tmp: Path, scenario: str = "hex-straight", rep: int = 0,
+                   insecure: bool = False) -> dict[str, Any]:
+    name = f"lockstep-{'insecure-' if insecure else ''}{rep}"
+    m, wall, procs = swarm_run(tmp / name, scenario, "lockstep", extra=["--insecure"] if insecure else None)
     rt = m["runtime"]
     sim = m["duration_s"]
     agents = [v for k, v in procs.items() if k.startswith("agent")]
@@ -309,7 +313,7 @@ def main() -> int:
     }
     with tempfile.TemporaryDirectory(prefix="bench-runtime-") as d:
         tmp = Path(d)
-        res["latency_reps"], res["lockstep_reps"] = [], []
+        res["latency_reps"], res["lockstep_reps"], res["lockstep_insecure_reps"] = [], [], []
         for r in range(args.reps):
             print(f"latency {r + 1}/{args.reps} ...", flush=True)
             res["latency_reps"].append(bench_latency(tmp, 12.0 if args.quick else 20.0, r))
@@ -317,8 +321,12 @@ def main() -> int:
             print(f"lockstep {r + 1}/{args.reps} ...", flush=True)
             res["lockstep_reps"].append(bench_lockstep(tmp, rep=r))
             print(res["lockstep_reps"][-1], flush=True)
+            # the same run without credentials and access control: what security costs
+            res["lockstep_insecure_reps"].append(bench_lockstep(tmp, rep=r, insecure=True))
+            print(res["lockstep_insecure_reps"][-1], flush=True)
         res["latency"] = medians(res["latency_reps"])
         res["lockstep"] = medians(res["lockstep_reps"])
+        res["lockstep_insecure"] = medians(res["lockstep_insecure_reps"])
         print("scale sweep ...", flush=True)
         res["scale"] = bench_scale(tmp, ns, dur)
     res["host"]["load_avg_end"] = os.getloadavg()
@@ -380,6 +388,10 @@ def print_table(res: dict[str, Any]) -> None:
           f"({ls['tick_ms']:.2f} ms per tick; CPU: agents "
           f"{ls['agents_cpu_s']:.1f} s, world {ls['world_cpu_s']:.1f} s, router "
           f"{ls['router_cpu_s']:.1f} s) | >= 20x |")
+    li = res["lockstep_insecure"]
+    print(f"| the same, `--insecure` (no credentials, no access control list) | "
+          f"{li['tick_loop_wall_s']:.2f} s = {rng(res, 'lockstep_insecure', 'x_real_time', fmt='.1f')}x real time "
+          f"(router CPU {li['router_cpu_s']:.1f} s) | |")
     print(f"\nwritten: {RESULTS.relative_to(ROOT)}")
 
 

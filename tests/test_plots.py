@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import matplotlib.image as mpimg
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 from matplotlib.axes import Axes
@@ -326,3 +327,19 @@ def test_layer_plot_marks_layers_without_a_value() -> None:
     # scenario a, delay 300, no compensation, 2 losses: 2 curves without any value, 2 layers each
     assert sum(len(ln.get_xdata()) for ln in na) == 4
     assert isinstance(na[0], Line2D)
+
+
+def test_layer_plot_of_a_sweep_with_four_varied_keys_holds_the_rest_at_baseline() -> None:
+    """The delay-loss sweep varies delay, loss, loss model and compensation over scenarios
+    with two layers: the layer figure draws three apart and holds the fourth."""
+    grid = ["faults.delay_ms", "faults.loss", "faults.loss_model", "faults.compensation"]
+    rows = []
+    for d, loss, model, comp, seed in itertools.product([0.0, 100.0], [0.0, 0.1], ["bernoulli", "gilbert-elliott"],
+                                                        [False, True], [1, 2]):
+        rows.append({"scenario": "v-straight", "seed": seed, "faults.delay_ms": d, "faults.loss": loss,
+                     "faults.loss_model": model, "faults.compensation": comp,
+                     "max_deviation_clear_layer1_m": 0.1 + d / 1000, "max_deviation_clear_layer2_m": 0.2 + d / 500,
+                     "max_deviation_layer1_m": 1.0, "max_deviation_layer2_m": 2.0})
+    fig = ep.layer_figure(rows, grid)
+    assert "held at baseline: faults.loss_model=bernoulli" in fig._suptitle.get_text()
+    plt.close(fig)

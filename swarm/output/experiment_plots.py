@@ -349,11 +349,28 @@ def _depth(r: dict[str, Any]) -> int:
     return max([0, *layer_columns(r, "max_deviation_m"), *layer_columns(r, HOLD_METRIC)])
 
 
+LAYER_SPLIT = (NOISE, DELAY, COMP)  # drawn apart first in the layer figure (link quality)
+
+
+def _layer_split(rows: list[dict[str, Any]], grid: list[str]) -> list[str]:
+    """The grid keys the layer figure draws apart: the varied ones, link quality first, at
+    most three (colour, line style, marker); the others are held at their baseline."""
+    keys = sorted((k for k in grid if k != FORM),
+                  key=lambda k: LAYER_SPLIT.index(k) if k in LAYER_SPLIT else len(LAYER_SPLIT))
+    return [k for k in keys if len({r.get(k) for r in rows}) > 1][:3]
+
+
 def layer_figure(rows: list[dict[str, Any]], grid: list[str]) -> Figure:
     """Per layer depth, the peak over the layer's UAVs of each UAV's formation-holding
     deviation (columns ``max_deviation_clear_layer{L}_m``) in the deepest formation of the
-    grid: one panel per scenario, median over seeds with min..max bars."""
-    split = [k for k in grid if k != FORM]
+    grid: one panel per scenario, median over seeds with min..max bars. At most three
+    varied grid keys are drawn apart (link quality first); the others are held at their
+    baseline (said in the title)."""
+    split = _layer_split(rows, grid)
+    base = _bases(rows, grid)
+    rows = _baseline(rows, grid, {FORM, *split}, base)
+    held = ", ".join(f"{k}={_fmt(base[k])}" for k in grid if k != FORM and k not in split
+                     and len({r.get(k) for r in rows}) <= 1 and base[k] is not None)
     scenarios = sorted({r["scenario"] for r in rows})
     fig, axes = plt.subplots(1, len(scenarios), figsize=(7.5 * len(scenarios) if len(scenarios) > 1 else 8, 5),
                              dpi=110, squeeze=False, layout="constrained", sharey=True)
@@ -392,7 +409,8 @@ def layer_figure(rows: list[dict[str, Any]], grid: list[str]) -> Figure:
     fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 4), fontsize=8, frameon=False)
     form = (f"formation {', '.join(sorted(forms))}, the deepest of the grid" if forms
             else "the scenario's formation")
-    fig.suptitle(f"error accumulation over layers ({form}): median over seeds\n{HOLDING}", fontsize=9)
+    fig.suptitle(f"error accumulation over layers ({form}): median over seeds\n{HOLDING}"
+                 + (f"\nheld at baseline: {held}" if held else ""), fontsize=9)
     return fig
 
 
