@@ -31,6 +31,12 @@ FLOOD_S = 20.0
 DURATION_S = FLOOD_S + 6.0
 FOLLOWERS = ("2", "3")
 TOLERANCE_M = 0.15  # realtime against realtime: one control period of lag at 2 m/s is 4 cm
+# RSS is compared over the flood, from WARM_S after the router is up to the flood's end
+# (the start-up and the end of a run, writing its results, have peaks of their own)
+WARM_S = 4.0
+# zenoh's receive path keeps about 20 MiB of buffers once a large message has reached a
+# process (measured: the same after 20 or 400 messages of 1 MiB): a fixed cost, not growth
+ZENOH_LARGE_MESSAGE_MIB = 24.0
 
 
 def role(p: psutil.Process) -> str:
@@ -48,9 +54,13 @@ def fly(tmp: Path, attack: str | None) -> dict[str, Any]:
                          env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     peaks: dict[str, float] = {}
     stop = threading.Event()
+    warm = threading.Event()
 
     def sample() -> None:
         while not stop.is_set():
+            if not warm.is_set():
+                stop.wait(0.1)
+                continue
             try:
                 kids = psutil.Process(p.pid).children(recursive=True)
             except psutil.NoSuchProcess:
@@ -69,6 +79,8 @@ def fly(tmp: Path, attack: str | None) -> dict[str, Any]:
         assert p.stderr is not None
         m = re.search(r"run (\S+): router at (\S+),", p.stderr.readline())
         assert m is not None
+        threading.Timer(WARM_S, warm.set).start()
+        threading.Timer(FLOOD_S, stop.set).start()
         if attack is not None:
             a = subprocess.run([sys.executable, str(ROOT / "tests" / "attacks.py"), attack, "--connect", m.group(2),
                                 "--run", m.group(1), "--seconds", f"{FLOOD_S:g}"], env=child_env(),
@@ -112,9 +124,11 @@ def test_a_flood_on_a_leader_key_leaves_the_followers_flying(attack: str, clean:
         b = base["uav"][uid]
         if b["max_deviation_clear_m"] is not None:
             assert u["max_deviation_clear_m"] == pytest.approx(b["max_deviation_clear_m"], abs=TOLERANCE_M), uid
-    # memory: every process within 20 % of the clean run's
+    # memory: every process within 20 % of the clean run's (the router, which the large
+    # messages reach before its size limit drops them: plus zenoh's fixed buffers)
     for who, mib in run["rss"].items():
-        assert mib <= 1.2 * clean["rss"][who], (who, mib, clean["rss"][who])
+        bound = 1.2 * clean["rss"][who] + (ZENOH_LARGE_MESSAGE_MIB if who == "router" and attack == "big" else 0.0)
+        assert mib <= bound, (who, mib, clean["rss"][who])
     # what reached the followers was dropped and counted, and the verdict says so
     ag = doc["runtime"]["agents"]
     if attack == "replay":  # every replayed state refused (in zenoh's callback)
