@@ -71,13 +71,20 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _pair(doc: dict[str, Any]) -> str:
+    p, t = doc.get("min_interagent_pair"), doc.get("min_interagent_distance_t_s")
+    return f" (UAVs {p[0]} and {p[1]} at {t:.2f} s)" if p and t is not None else ""
+
+
 def print_summary(doc: dict[str, Any], out: Path) -> None:
     conv = doc.get("convergence_time_s")
     flags = "" if doc.get("maintenance", True) else ", maintenance off"
     v = doc.get("verdict") or {"status": "ok", "reasons": []}
     print(f"{doc['scenario']} [{doc['engine']}{flags}] seed {doc['seed']}: {v['status']}, "
           f"converged {f'{conv:.2f} s' if conv is not None else 'never'}, "
-          f"collisions {doc['collisions']}, min inter-UAV distance {doc['min_interagent_distance_m']:.2f} m")
+          f"collisions {doc['collisions']} ({doc.get('inter_uav_collisions', 0)} between UAVs, "
+          f"{doc.get('obstacle_collisions', 0)} with obstacles), min inter-UAV distance "
+          f"{doc['min_interagent_distance_m']:.2f} m{_pair(doc)}")
     d_safe = doc.get("d_safe_m")
     print(f"{'uav':>4} {'leaders':>8} {'layer':>5} {'max dev m':>9} {'final m':>8} {'clear m':>8} "
           f"{'avoid':>6} {'maint':>6}")

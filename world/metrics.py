@@ -61,8 +61,60 @@ def min_pair_distance(x: Array, y: Array) -> tuple[float, int]:
 
 
 def _sorted_by_x(x: Array, y: Array) -> tuple[Array, Array]:
+    xs, ys, _ = _sorted_with_order(x, y)
+    return xs, ys
+
+
+def _sorted_with_order(x: Array, y: Array) -> tuple[Array, Array, np.ndarray]:
     order = np.argsort(x, axis=1)
-    return np.take_along_axis(x, order, 1), np.take_along_axis(y, order, 1)
+    return np.take_along_axis(x, order, 1), np.take_along_axis(y, order, 1), order
+
+
+def contact_episodes(xs: Array, ys: Array, order: np.ndarray, limit: float) -> int:
+    """Distinct contact episodes of UAV pairs closer than ``limit`` (an episode: the
+    consecutive ticks a pair stays closer), from positions sorted by x per tick
+    (``order``: the UAV index of each sorted column). Sort and sweep: pairs at offset j
+    in x order are measured only while some tick has an x gap below ``limit``."""
+    K, N = xs.shape
+    ks, pairs = [], []
+    for j in range(1, N):
+        dx = xs[:, j:] - xs[:, :-j]
+        if not (dx < limit).any():
+            break
+        kk, cc = np.nonzero(dx < limit)
+        d = np.hypot(dx[kk, cc], ys[kk, cc + j] - ys[kk, cc])
+        hit = d < limit
+        kk, cc = kk[hit], cc[hit]
+        a, b = order[kk, cc], order[kk, cc + j]
+        ks.append(kk)
+        pairs.append(np.minimum(a, b) * N + np.maximum(a, b))
+    if not ks:
+        return 0
+    k, p = np.concatenate(ks), np.concatenate(pairs)
+    if k.size == 0:
+        return 0
+    o = np.lexsort((k, p))
+    k, p = k[o], p[o]
+    new = np.ones(k.size, dtype=bool)
+    new[1:] = (p[1:] != p[:-1]) | (k[1:] != k[:-1] + 1)
+    return int(np.count_nonzero(new))
+
+
+def closest_pair(x: Array, y: Array) -> tuple[int, int]:
+    """Indices ``(i, j)``, i < j, of the closest two UAVs at one tick (positions ``x``,
+    ``y`` of shape (N,), N >= 2), by sort and sweep."""
+    o = np.argsort(x)
+    xs, ys = x[o], y[o]
+    best, pair = math.inf, (0, 1)
+    for j in range(1, len(xs)):
+        dx = xs[j:] - xs[:-j]
+        if dx.min() >= best:
+            break
+        d = np.hypot(dx, ys[j:] - ys[:-j])
+        c = int(np.argmin(d))
+        if d[c] < best:
+            best, pair = float(d[c]), (int(o[c]), int(o[c + j]))
+    return min(pair), max(pair)
 
 
 def _sweep(xs: Array, ys: Array) -> tuple[float, int]:
@@ -93,10 +145,11 @@ def _sweep(xs: Array, ys: Array) -> tuple[float, int]:
 
 
 def compute_metrics(rec: Recorder, f: Formation, *, d_safe_m: float = math.inf,
-                    cfg: MetricsConfig | None = None) -> dict[str, Any]:
+                    cfg: MetricsConfig | None = None, radius_m: float = 0.5) -> dict[str, Any]:
     """The metrics of ``metrics.json`` (everything but run identity) from a recording of
     formation ``f``; ``d_safe_m`` is the avoidance safety distance (``below_d_safe_s``),
-    ``cfg`` the thresholds (the scenario's ``[metrics]``, docs/ALGORITHM.md §10)."""
+    ``cfg`` the thresholds (the scenario's ``[metrics]``, docs/ALGORITHM.md §10),
+    ``radius_m`` the UAVs' body radius (contacts)."""
     cfg = cfg if cfg is not None else MetricsConfig()
     ids, leaders, layer, root = f.ids, f.leaders, f.layer, f.root
     dev = rec.deviation
@@ -109,10 +162,16 @@ def compute_metrics(rec: Recorder, f: Formation, *, d_safe_m: float = math.inf,
     any_avoid = avoid.any(axis=1)
     clear = rec.clearance.min(axis=0) if rec.n_ticks else np.full(rec.n, np.inf)
     if rec.n >= 2:
-        xs, ys = _sorted_by_x(rec.x, rec.y)  # sorted once for both sweeps
+        xs, ys, order = _sorted_with_order(rec.x, rec.y)  # sorted once for every sweep
         dmin, kmin = _sweep(xs, ys)
+        pmin = closest_pair(rec.x[kmin], rec.y[kmin])
+        uav_contacts = contact_episodes(xs, ys, order, 2.0 * radius_m)
     else:
-        dmin, kmin = math.inf, 0
+        dmin, kmin, pmin, uav_contacts = math.inf, 0, None, 0
+    # obstacle contacts: episodes of a UAV's clearance below its radius
+    touch = rec.clearance < radius_m
+    obstacle_contacts = int(np.count_nonzero(touch[0])) + int(np.count_nonzero(touch[1:] & ~touch[:-1])) \
+        if rec.n_ticks else 0
     conv_end = int(np.argmax(t >= settle - 1e-9)) if after.any() else len(t)
     if rec.n >= 2:
         dmin_conv, _ = _sweep(xs[: max(conv_end, 1)], ys[: max(conv_end, 1)])
@@ -171,9 +230,14 @@ def compute_metrics(rec: Recorder, f: Formation, *, d_safe_m: float = math.inf,
     age_f = rec.age[:, fol] if rec.n > 1 else np.zeros((len(t), 0))
     return {
         "convergence_time_s": conv,
-        "collisions": int(np.sum(clear < 0.0)),
+        "collisions": uav_contacts + obstacle_contacts,
+        "inter_uav_collisions": uav_contacts,
+        "obstacle_collisions": obstacle_contacts,
+        "obstacle_penetrations": int(np.sum(clear < 0.0)),
+        "uav_radius_m": radius_m,
         "min_interagent_distance_m": _num(dmin),
         "min_interagent_distance_t_s": _num(t[kmin]) if len(t) else None,
+        "min_interagent_pair": [int(ids[pmin[0]]), int(ids[pmin[1]])] if pmin is not None else None,
         "min_interagent_distance_convergence_m": _num(dmin_conv),
         "max_deviation_m": _num(fdev[after_rows].max()) if n_after and fdev.size else None,
         "mean_deviation_m": _num(fdev[after].mean()) if n_after and fdev.size else None,

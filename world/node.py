@@ -580,7 +580,8 @@ class WorldNode:
         assert rec is not None
         rec.trim()
         s, f = self.s, self.f
-        metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m, cfg=s.metrics)
+        metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m, cfg=s.metrics,
+                                  radius_m=s.uav_radius_m)
         led = self.ledger.extra(s.dt_s, self.sim.n_ticks, faulted=self.track_faults)
         ev = Evidence(self.ids, self.sim.n_ticks, lost=list(self.ledger.lost_log), killed=set(self.ledger.killed),
                       stalled=dict(self.stalled), reports=dict(self.reports), late_ticks=self.late_ticks,

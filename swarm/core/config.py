@@ -134,6 +134,8 @@ class Scenario:
     duration_s: float = _f(40.0, "simulated duration, s", positive=True)
     seed: int = _f(1, "random seed", lo=0)
     dt_s: float = _f(0.02, "world and control step, s", positive=True)
+    uav_radius_m: float = _f(0.5, "a UAV's body radius, m: two UAVs touch closer than twice it, a UAV "
+                             "and an obstacle closer than it (metrics.json contacts)", lo=0.0)
     leader: LeaderConfig = field(default_factory=LeaderConfig)
     init: InitConfig = field(default_factory=InitConfig)
     control: ControlConfig = field(default_factory=ControlConfig)

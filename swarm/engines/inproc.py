@@ -68,7 +68,8 @@ def run_inprocess(s: Scenario, *, record: bool = True,
         if bus.rejected:  # corrupted copies that no longer decode
             ledger.reject("state", bus.rejected)
     rec = sim.recorder
-    metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m, cfg=s.metrics) if rec is not None else {}
+    metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m, cfg=s.metrics,
+                              radius_m=s.uav_radius_m) if rec is not None else {}
     extra = {"verdict": verdict(Evidence(ledger.ids, sim.n_ticks, lost=list(ledger.lost_log),
                                          killed=set(ledger.killed)), s.verdict),
              **ledger.extra(s.dt_s, sim.n_ticks, faulted=fc is not None)}

@@ -10,7 +10,7 @@ from typing import Any
 
 RESULT_METRICS = [
     "max_deviation_m", "mean_deviation_m", "max_deviation_clear_m", "mean_deviation_clear_m",
-    "convergence_time_s", "collisions", "min_interagent_distance_m",
+    "convergence_time_s", "collisions", "inter_uav_collisions", "obstacle_collisions", "min_interagent_distance_m",
     "min_interagent_distance_convergence_m", "final_max_deviation_m", "lost_messages",
     "stale_fraction",
 ]
