@@ -537,7 +537,10 @@ class FakeWorld:
         wait_for(lambda: self.pub.matching_status.matching, timeout_s, "a tick subscriber")
 
     def put(self, key: str, payload: bytes) -> None:
-        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        if key == self.keys.tick:  # the publisher whose match wait_subscriber saw
+            self.pub.put(payload)
+        else:
+            self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def alive_tokens(self) -> list[str]:
         return sorted({str(r.ok.key_expr) for r in
@@ -590,6 +593,7 @@ def test_monitor_drops_invalid_messages_and_only_listens(no_orphans: None, tmp_p
     want: dict[str, int] = defaultdict(int)
     for _, _, kind in bad:
         want[kind] += 1
+    assert s["received"].get("tick") == K + 1  # every good tick arrived, so did the bad
     assert {k: v for k, v in s["rejected"].items() if v} == dict(want)
     assert s["states_logged"] == K * 7
     assert w.foreign == []  # nothing was published on the run's keys but by the test
