@@ -50,10 +50,15 @@ def fields(kind: str, uav: Any = None) -> st.SearchStrategy[dict[str, Any]]:
                   "a_m": floats, "mode": modes, "stale": st.lists(ids, max_size=4),
                   "wall_ns": st.integers(0, UINT63_MAX)},
         "cmd": {"uav": u, "seq": seq, "t_s": floats, "vx_mps": floats, "vy_mps": floats, "w_radps": floats,
-                "mode": modes, "a_m": floats, "target_x_m": floats, "target_y_m": floats},
+                "mode": modes, "a_m": floats, "target_x_m": floats, "target_y_m": floats,
+                "safety": st.sampled_from([0, 1, 2])},
         "pose": {"uav": u, "seq": seq, "t_s": floats, "x_m": floats, "y_m": floats, "psi_rad": floats,
                  "obstacles_seq": seq},
         "obstacles": {"uav": u, "seq": seq, "t_s": floats, "obstacles": st.lists(obstacle, max_size=4)},
+        "neighbors": {"uav": u, "seq": seq, "t_s": floats,
+                      "ids": st.lists(ids, max_size=5, unique=True).map(sorted),
+                      "pos": st.lists(floats, min_size=10, max_size=10),
+                      "vel": st.lists(floats, min_size=10, max_size=10)},
         "tick": {"seq": seq, "t_s": floats, "lost": st.lists(ids, max_size=4), "done": st.booleans()},
         "report": {"uav": u, "steps": uints, "deadline_misses": uints, "step_p99_ms": floats, "cpu_s": floats,
                    "rss_mb": floats, "rejected": uints, "loop_s": floats, "loop_cpu_s": floats,
@@ -64,6 +69,8 @@ def fields(kind: str, uav: Any = None) -> st.SearchStrategy[dict[str, Any]]:
     def timed(d: dict[str, Any], on_time: bool) -> dict[str, Any]:
         if on_time and "seq" in d and d["seq"] * DT <= MAX_ABS:
             d = {**d, "t_s": d["seq"] * DT}
+        if kind == "neighbors":  # two numbers of position and of velocity per id
+            d = {**d, "pos": d["pos"][:2 * len(d["ids"])], "vel": d["vel"][:2 * len(d["ids"])]}
         return d
 
     return st.builds(timed, st.fixed_dictionaries(base), st.booleans())
@@ -83,12 +90,19 @@ def decoded(kind: str, d: dict[str, Any], sender: int | None) -> Any:
         return None
 
 
-AGENT_KINDS = ["pose", "obstacles", "tick", "state"]
+AGENT_KINDS = ["pose", "obstacles", "neighbors", "tick", "state"]
+S_SAFE = load_scenario("v-straight", ["duration_s=2.0", "safety.enabled=true"])
 
 
 def feed_agent(node: AgentNode, kind: str, d: dict[str, Any], now: float) -> None:
     """What the agent's shell does with a decoded sample (swarm/runtime/agent_proc.py)."""
     sender = d.get("uav") if kind == "state" else node.uav if kind in ("pose", "obstacles") else None
+    if kind == "neighbors":  # for this UAV, not naming it
+        keep = [j for j, u in enumerate(d["ids"]) if u != node.uav]
+        d = {**d, "uav": node.uav, "ids": [d["ids"][j] for j in keep],
+             "pos": [d["pos"][2 * j + a] for j in keep for a in (0, 1)],
+             "vel": [d["vel"][2 * j + a] for j in keep for a in (0, 1)]}
+        sender = node.uav
     if kind == "state" and sender not in node.leaders and node.leaders:  # (the leader gets them too)
         d = {**d, "uav": node.leaders[0]}
         sender = node.leaders[0]
@@ -99,6 +113,8 @@ def feed_agent(node: AgentNode, kind: str, d: dict[str, Any], now: float) -> Non
         node.on_pose(m)
     elif kind == "obstacles":
         node.on_obstacles(m)
+    elif kind == "neighbors":
+        node.on_neighbors(m)
     elif kind == "tick":
         node.on_tick(m)
     else:
@@ -106,6 +122,15 @@ def feed_agent(node: AgentNode, kind: str, d: dict[str, Any], now: float) -> Non
             node.record_latency(1e-3 * (now * 1e9 - m.wall_ns))
         node.rank_state(m.uav, m.seq)
         node.on_leader_state(m, wire(kind, d), now=m.t_s if node.lockstep else now)
+
+
+def in_formation(d: dict[str, Any]) -> dict[str, Any]:
+    """A neighbours message keeping only the ids of the formation (for a preamble that
+    must be accepted)."""
+    keep = [j for j, u in enumerate(d["ids"]) if u in IDS]
+    return {**d, "ids": [d["ids"][j] for j in keep],
+            "pos": [d["pos"][2 * j + a] for j in keep for a in (0, 1)],
+            "vel": [d["vel"][2 * j + a] for j in keep for a in (0, 1)]}
 
 
 def check_outputs(node: AgentNode) -> None:
@@ -126,15 +151,18 @@ FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCh
 
 @pytest.mark.parametrize("engine", [Engine.LOCKSTEP, Engine.REALTIME])
 @pytest.mark.parametrize("uav", [1, 2, 5])  # the leader, a first-layer and a second-layer follower
+@pytest.mark.parametrize("safety", [False, True])
 @FUZZ
-@given(first=st.tuples(fields("pose"), fields("obstacles")), msgs=messages)
-def test_agent_takes_any_accepted_message(engine: Engine, uav: int, first: tuple[dict[str, Any], dict[str, Any]],
+@given(first=st.tuples(fields("pose"), fields("obstacles"), fields("neighbors")), msgs=messages)
+def test_agent_takes_any_accepted_message(engine: Engine, uav: int, safety: bool,
+                                          first: tuple[dict[str, Any], dict[str, Any], dict[str, Any]],
                                           msgs: list[tuple[str, dict[str, Any]]]) -> None:
-    node = AgentNode(S, F, uav, engine=engine)
+    node = AgentNode(S_SAFE if safety else S, F, uav, engine=engine)
     now = 0.0
-    # tick 0 with a fuzzed pose and obstacle set of its own: the batch steps on them
+    # tick 0 with a fuzzed pose, obstacle set and neighbours of its own: the batch steps on them
     zero = {"seq": 0, "t_s": 0.0}
     preamble = [("tick", {**zero, "lost": [], "done": False}), ("obstacles", {**first[1], **zero, "uav": uav}),
+                ("neighbors", {**in_formation(first[2]), **zero}),
                 ("pose", {**first[0], **zero, "uav": uav, "obstacles_seq": 0})]
     for kind, d in [*preamble, *msgs]:
         feed_agent(node, kind, d, now)

@@ -145,11 +145,13 @@ def _sweep(xs: Array, ys: Array) -> tuple[float, int]:
 
 
 def compute_metrics(rec: Recorder, f: Formation, *, d_safe_m: float = math.inf,
-                    cfg: MetricsConfig | None = None, radius_m: float = 0.5) -> dict[str, Any]:
+                    cfg: MetricsConfig | None = None, radius_m: float = 0.5,
+                    safety: bool = False) -> dict[str, Any]:
     """The metrics of ``metrics.json`` (everything but run identity) from a recording of
     formation ``f``; ``d_safe_m`` is the avoidance safety distance (``below_d_safe_s``),
     ``cfg`` the thresholds (the scenario's ``[metrics]``, docs/ALGORITHM.md §10),
-    ``radius_m`` the UAVs' body radius (contacts)."""
+    ``radius_m`` the UAVs' body radius (contacts); ``safety``: the safety filter was on
+    (what it did: ``safety_*``)."""
     cfg = cfg if cfg is not None else MetricsConfig()
     ids, leaders, layer, root = f.ids, f.leaders, f.layer, f.root
     dev = rec.deviation
@@ -225,6 +227,15 @@ def compute_metrics(rec: Recorder, f: Formation, *, d_safe_m: float = math.inf,
             "avoidance_intervals": intervals(avoid[:, i], t, rec.dt_s) if av else [],
             "maintenance_intervals": intervals(maint[:, i], t, rec.dt_s) if mt else [],
         }
+    extra: dict[str, Any] = {}
+    if safety:  # what the safety filter did: ticks it changed a command, and infeasible ones
+        filt = np.count_nonzero(rec.safety > 0, axis=0)
+        fb = np.count_nonzero(rec.safety == 2, axis=0)
+        for i, uid in enumerate(ids):
+            uav[str(uid)]["safety_filtered_s"] = round(float(filt[i]) * rec.dt_s, 9)
+            uav[str(uid)]["safety_fallback_ticks"] = int(fb[i])
+        extra = {"safety_filtered_s": round(float(filt.sum()) * rec.dt_s, 9),
+                 "safety_fallback_ticks": int(fb.sum())}
     fdev = dev[:, fol] if rec.n > 1 else np.zeros((len(t), 0))
     hdev = fdev[holding] if fdev.size else fdev
     age_f = rec.age[:, fol] if rec.n > 1 else np.zeros((len(t), 0))
@@ -247,6 +258,7 @@ def compute_metrics(rec: Recorder, f: Formation, *, d_safe_m: float = math.inf,
         "max_message_age_s": _num(age_f.max()) if age_f.size else None,
         "avoiders": [int(u) for u, a in zip(ids, avoided.tolist(), strict=True) if a],
         "maintainers": [int(u) for u, m in zip(ids, maintained.tolist(), strict=True) if m],
+        **extra,
         "uav": uav,
     }
 

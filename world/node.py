@@ -39,6 +39,7 @@ from swarm.core.formation import Formation
 from swarm.core.messages import (
     AgentReport,
     CommandReport,
+    NeighborsMsg,
     ObstaclesMsg,
     RunConfig,
     TickMsg,
@@ -67,7 +68,7 @@ WARN_FIRST = 20  # log the first rejections, then every 1000th
 class Send:
     """Put ``msg`` on its key (obstacles and pose: ``uav/<id>/...``; tick: ``world/tick``)."""
 
-    msg: ObstaclesMsg | WorldPose | TickMsg
+    msg: ObstaclesMsg | NeighborsMsg | WorldPose | TickMsg
 
 
 @dataclass(frozen=True)
@@ -122,6 +123,7 @@ class WorldNode:
         self.mode[f.root] = int(Mode.LEADER)
         self.target = self.sim.p.copy()
         self.a_m = np.zeros(n)
+        self.safety = np.zeros(n, dtype=np.int8) if s.safety.enabled else None
         self.cmd_seq = np.full(n, -1, dtype=np.int64)
         self.pending: set[int] = set()  # lockstep: live agents whose command of tick k is missing
         self._stale_now: dict[int, tuple[int, bool]] = {}  # uav -> (seq, stale) of its state
@@ -231,6 +233,8 @@ class WorldNode:
         self.mode[i] = msg.mode
         self.a_m[i] = msg.a_m
         self.target[i] = (msg.target_x_m, msg.target_y_m)
+        if self.safety is not None:
+            self.safety[i] = msg.safety
         self.cmd_seq[i] = msg.seq
 
     def on_alive(self, uid: Any, alive: bool, *, now: float) -> bool:
@@ -350,6 +354,11 @@ class WorldNode:
         p, psi = sim.p, sim.psi
         alive = self.ledger.alive
         out = self._out
+        nb = sim.sense_neighbors()  # the safety filter's input, when it is on
+        if nb is not None:
+            ni, nj = nb
+            ids = np.asarray(self.ids)
+            cut = np.searchsorted(ni, np.arange(len(self.ids) + 1))
         for i, uid in enumerate(self.ids):
             if not alive[i] or (only is not None and uid not in only):
                 continue
@@ -361,6 +370,11 @@ class WorldNode:
                     self._obs_t[i] = t
                 obs = tuple(self._obs_dicts[m] for m in seen)
                 out.append(Send(ObstaclesMsg(uid, self._obs_seq[i], self._obs_t[i], obs)))
+            if nb is not None:
+                js = nj[cut[i]:cut[i + 1]]
+                out.append(Send(NeighborsMsg(uid, k, t, tuple(ids[js].tolist()),
+                                             tuple(p[js].ravel().tolist()),
+                                             tuple(sim.v[js].ravel().tolist()))))
             out.append(Send(WorldPose(uid, k, t, float(p[i, 0]), float(p[i, 1]), float(psi[i]),
                                       self._obs_seq[i])))
         out.append(Send(self._tick_msg()))
@@ -379,7 +393,8 @@ class WorldNode:
         self._tick_ended = True
         k = self.k
         self.ticker.finish(self.cmd, self.mode, self.target, self.a_m, self._clearance,
-                           stale=self._stale_rows() if self.track_faults else None)
+                           stale=self._stale_rows() if self.track_faults else None,
+                           safety=None if self.safety is None else self.safety.copy())
         if k % 500 == 0:
             if self.lockstep:
                 log.info("tick %d / %d", k, self.sim.n_ticks)
@@ -580,7 +595,7 @@ class WorldNode:
         assert rec is not None
         rec.trim()
         s, f = self.s, self.f
-        metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m, cfg=s.metrics,
+        metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m, cfg=s.metrics, safety=s.safety.enabled,
                                   radius_m=s.uav_radius_m)
         led = self.ledger.extra(s.dt_s, self.sim.n_ticks, faulted=self.track_faults)
         ev = Evidence(self.ids, self.sim.n_ticks, lost=list(self.ledger.lost_log), killed=set(self.ledger.killed),

@@ -32,6 +32,7 @@ class Recorder:
     clearance: Array = field(init=False)
     cmd: Array = field(init=False)
     age: Array = field(init=False)
+    safety: np.ndarray = field(init=False)  # what the safety filter did (safety.NOMINAL, ...)
     k: int = 0
 
     def __post_init__(self) -> None:
@@ -49,9 +50,11 @@ class Recorder:
         self.clearance = np.full((K, N), np.inf)
         self.cmd = np.full((K, N, 3), 0.0)
         self.age = np.full((K, N), 0.0)
+        self.safety = np.full((K, N), 0, dtype=np.int8)
 
     def record(self, t: float, p: Array, psi: Array, mode: np.ndarray, slot: Array, target: Array,
-               a_m: Array, clearance_min: Array | None, cmd: Array, age: Array | None = None) -> None:
+               a_m: Array, clearance_min: Array | None, cmd: Array, age: Array | None = None,
+               safety: np.ndarray | None = None) -> None:
         k = self.k
         self.t[k] = t
         self.x[k] = p[:, 0]
@@ -66,12 +69,15 @@ class Recorder:
         self.cmd[k] = cmd
         if age is not None:
             self.age[k] = age
+        if safety is not None:
+            self.safety[k] = safety
         self.k = k + 1
 
     def trim(self) -> None:
         """Drop unrecorded ticks (a run that ended early)."""
         k = self.k
-        for name in ("t", "x", "y", "psi", "mode", "slot", "target", "a_m", "clearance", "cmd", "age"):
+        for name in ("t", "x", "y", "psi", "mode", "slot", "target", "a_m", "clearance", "cmd", "age",
+                     "safety"):
             setattr(self, name, getattr(self, name)[:k])
         self.n_ticks = k
 

@@ -23,6 +23,7 @@ from swarm.core.formation import Formation
 from swarm.core.geometry import Array
 from swarm.core.obstacles import ObstacleSet
 from world.dynamics import heading_trig, integrate, saturate, saturation_bounds
+from world.neighbors import NeighborSensor
 from world.recorder import Recorder, nominal_slots
 
 
@@ -66,6 +67,10 @@ class WorldSim:
         self._bounds = saturation_bounds(f.n, *self._lim)
         self._range = np.array(s.avoidance.sensor_range_m)
         self._no_sensed = np.zeros((f.n, 0), dtype=bool)
+        # the other UAVs each senses: only when the safety filter (their one user) is on
+        self.neighbor_sensor = (NeighborSensor(f.n, s.safety.sensor_range_m)
+                                if s.safety.enabled else None)
+        self.v = np.zeros((f.n, 2))  # world velocity over the last step, m/s (0 at t = 0)
 
     @property
     def t(self) -> float:
@@ -78,8 +83,16 @@ class WorldSim:
         c = self.obstacles.clearance(self.p)
         return c, c <= self._range
 
+    def sense_neighbors(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(i, j) ordered pairs of UAVs within ``safety.sensor_range_m`` of each other,
+        sorted by i then j (:class:`world.neighbors.NeighborSensor`); None with the filter
+        off. A neighbour's position is ``p[j]``, its velocity ``v[j]``."""
+        if self.neighbor_sensor is None:
+            return None
+        return self.neighbor_sensor.sense(self.p)
+
     def record(self, clearance: Array | None, mode: np.ndarray, target: Array, a_m: Array,
-               cmd: Array, age: Array | None = None) -> None:
+               cmd: Array, age: Array | None = None, safety: np.ndarray | None = None) -> None:
         if self.recorder is None:
             return
         root = self.formation.root
@@ -88,7 +101,7 @@ class WorldSim:
             cm = None
         else:
             cm = clearance[:, 0] if clearance.shape[1] == 1 else clearance.min(axis=1)
-        self.recorder.record(self.t, self.p, self.psi, mode, slot, target, a_m, cm, cmd, age)
+        self.recorder.record(self.t, self.p, self.psi, mode, slot, target, a_m, cm, cmd, age, safety)
 
     def heading_trig(self) -> Array:
         """(N, 2) cos and sin of every UAV's heading now: what :meth:`advance` integrates
@@ -101,5 +114,8 @@ class WorldSim:
 
         ``heading_trig``: :meth:`heading_trig` of this tick, if the caller took it."""
         u = saturate(cmd, *self._lim, bounds=self._bounds)
+        p0 = self.p
         self.p, self.psi = integrate(self.p, self.psi, u, self.dt, heading_trig)
+        if self.neighbor_sensor is not None:
+            self.v = (self.p - p0) / self.dt
         self.k += 1

@@ -54,7 +54,8 @@ class Ticker:
 
     def finish(self, cmd: Array, mode: np.ndarray, target: Array, a_m: Array,
                clearance: Array | None, *, age: Array | None = None,
-               stale: np.ndarray | None = None, heading_trig: Array | None = None) -> None:
+               stale: np.ndarray | None = None, heading_trig: Array | None = None,
+               safety: np.ndarray | None = None) -> None:
         """End tick k: lost UAVs hover and are recorded as such, the ledger counts the
         tick's stale links (``stale``: per UAV, None when not tracked), the world records
         tick k and integrates to k + 1. ``cmd``, ``mode``, ``target`` and ``a_m`` may be
@@ -68,5 +69,7 @@ class Ticker:
             mode[dead] = int(Mode.WAITING)
             target[dead] = self.sim.p[dead]
             a_m[dead] = 0.0
-        self.sim.record(clearance, mode, target, a_m, cmd, age)
+            if safety is not None:
+                safety[dead] = 0
+        self.sim.record(clearance, mode, target, a_m, cmd, age, safety)
         self.sim.advance(cmd, heading_trig)

@@ -84,6 +84,20 @@ class AvoidanceConfig:
 
 
 @dataclass
+class SafetyConfig:
+    """The safety filter on the commanded velocity (beyond the paper; docs/ALGORITHM.md §11):
+    a control-barrier-function QP between the formation law and the actuators."""
+
+    enabled: bool = _f(False, "filter every UAV's command (off: the paper's behaviour)")
+    d_min_m: float = _f(0.0, "closest two UAVs may come, m (0: twice uav_radius_m)", lo=0.0)
+    gamma: float = _f(4.0, "barrier gain of a UAV pair, 1/s: the closing speed allowed at distance "
+                      "D is gamma (D^2 - d_min^2) / (4 D)", positive=True)
+    gamma_obstacle: float = _f(4.0, "barrier gain of an obstacle, 1/s: the approach speed allowed "
+                               "at clearance c is gamma_obstacle (c - d_safe_m)", positive=True)
+    sensor_range_m: float = _f(10.0, "range at which a UAV senses the other UAVs, m", positive=True)
+
+
+@dataclass
 class MetricsConfig:
     """Thresholds of the metrics (docs/ALGORITHM.md §10): what counts as converged and as
     formation-holding. They change what is reported, not how the swarm flies."""
@@ -140,6 +154,7 @@ class Scenario:
     init: InitConfig = field(default_factory=InitConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     verdict: VerdictConfig = field(default_factory=VerdictConfig)
     obstacle: list[ObstacleConfig] = field(default_factory=list)
@@ -177,6 +192,12 @@ class Scenario:
             self.faults.check_ids(f.ids, [int(x) for x in f.layer])
         self._formation = f
 
+    @property
+    def d_min_m(self) -> float:
+        """The safety filter's closest distance between two UAVs, m (``safety.d_min_m``,
+        0: twice ``uav_radius_m``)."""
+        return self.safety.d_min_m or 2.0 * self.uav_radius_m
+
     def with_maintenance(self, on: bool) -> Scenario:
         """This scenario with formation maintenance (Section 4.3) on or off."""
         if self.avoidance.maintenance == on:
@@ -203,7 +224,8 @@ def _plain(v: Any) -> Any:
 
 
 SECTIONS = {"leader": LeaderConfig, "init": InitConfig, "control": ControlConfig,
-            "avoidance": AvoidanceConfig, "metrics": MetricsConfig, "verdict": VerdictConfig}
+            "avoidance": AvoidanceConfig, "metrics": MetricsConfig, "verdict": VerdictConfig,
+            "safety": SafetyConfig}
 
 
 def _check_value(src: str, key: str, f: dataclasses.Field[Any], typ: Any, v: Any) -> Any:
@@ -282,6 +304,9 @@ def _validate(s: Scenario) -> None:
         raise ConfigError(src, "leader.speed_mps", "exceeds control.vx_max_mps: the leader cannot fly it")
     if s.dt_s > s.duration_s:
         raise ConfigError(src, "dt_s", "must not exceed duration_s")
+    if s.safety.d_min_m and s.safety.d_min_m < 2.0 * s.uav_radius_m:
+        raise ConfigError(src, "safety.d_min_m", f"is below twice uav_radius_m ({2 * s.uav_radius_m:g} m): "
+                          "the bodies would touch")
     for i, o in enumerate(s.obstacle):
         if o.shape == "rect" and not (o.size[0] > 0 and o.size[1] > 0):
             raise ConfigError(src, f"obstacle[{i}].size", "both sides must be > 0")

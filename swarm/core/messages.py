@@ -51,6 +51,21 @@ class PoseMsg:
 
 
 @dataclass(frozen=True)
+class NeighborsMsg:
+    """The other UAVs one UAV senses at a tick (key ``uav/<id>/neighbors``), from the world:
+    ids in formation order, world-frame positions ``pos`` (x0, y0, x1, y1, ...) in m and
+    velocities ``vel`` over the last step (same layout) in m/s. Sent every tick to every live
+    UAV while the safety filter is on (docs/PROTOCOL.md)."""
+
+    uav: int
+    seq: int
+    t_s: float
+    ids: tuple[int, ...] = ()
+    pos: tuple[float, ...] = ()
+    vel: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
 class ObstaclesMsg:
     """Obstacles sensed by one UAV at a tick (key ``uav/<id>/obstacles``).
 
@@ -84,6 +99,7 @@ class CommandReport(CommandMsg):
     a_m: float  # absolute lateral displacement A, m
     target_x_m: float  # target p* the agent steers to, m
     target_y_m: float
+    safety: int = 0  # what the safety filter did: 0 nothing, 1 filtered, 2 infeasible (fallback)
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ from collections.abc import Callable
 import numpy as np
 
 from swarm.core.agent import AgentBatch
+from swarm.core.agent.safety import Neighbors
 from swarm.core.config import Scenario
 from swarm.core.enums import Engine
 from swarm.engines.bus import DirectBus, FaultBus
@@ -55,12 +56,16 @@ def run_inprocess(s: Scenario, *, record: bool = True,
         trig = sim.heading_trig()
         batch.on_pose(sim.p, sim.psi, trig)
         batch.on_obstacles(sim.obstacles, sensed)
+        nb = sim.sense_neighbors()
+        if nb is not None:  # the safety filter's input: the UAVs each one senses
+            i, j = nb
+            batch.on_neighbors(Neighbors(i, sim.p[j], sim.v[j]))
         bus.deliver(batch, t, alive)
         out = batch.step(now=t)
         bus.publish(k, t, sim.p, sim.psi, out, alive, trig)
         stale = out.stale.any(axis=1) if out.stale is not None else None
         ticker.finish(out.cmd, out.mode, out.target, out.a_m, clearance, age=out.age_s, stale=stale,
-                      heading_trig=trig)
+                      heading_trig=trig, safety=out.safety)
         if progress is not None and k % PROGRESS_EVERY == 0:
             progress(k, sim.n_ticks)
     if fc is not None:
@@ -68,7 +73,7 @@ def run_inprocess(s: Scenario, *, record: bool = True,
         if bus.rejected:  # corrupted copies that no longer decode
             ledger.reject("state", bus.rejected)
     rec = sim.recorder
-    metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m, cfg=s.metrics,
+    metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m, cfg=s.metrics, safety=s.safety.enabled,
                               radius_m=s.uav_radius_m) if rec is not None else {}
     extra = {"verdict": verdict(Evidence(ledger.ids, sim.n_ticks, lost=list(ledger.lost_log),
                                          killed=set(ledger.killed)), s.verdict),

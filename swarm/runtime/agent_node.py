@@ -29,11 +29,20 @@ import numpy as np
 
 from faults.layer import DelayQueue, Delivery, FaultLayer, usable
 from swarm.core.agent import AgentBatch
+from swarm.core.agent.safety import Neighbors
 from swarm.core.config import Scenario
 from swarm.core.enums import Engine
 from swarm.core.errors import SwarmError
 from swarm.core.formation import Formation
-from swarm.core.messages import CommandReport, ObstaclesMsg, RunConfig, StateMsg, TickMsg, WorldPose
+from swarm.core.messages import (
+    CommandReport,
+    NeighborsMsg,
+    ObstaclesMsg,
+    RunConfig,
+    StateMsg,
+    TickMsg,
+    WorldPose,
+)
 from swarm.core.obstacles import ObstacleSet
 from swarm.wire import codec
 from swarm.wire.codec import resolve_config
@@ -111,6 +120,8 @@ class AgentNode:
         self._canonical_payload = any(self.link.corrupts(lid, uav) for lid in self.leaders)
         self.pose: WorldPose | None = None
         self._obstacles: dict[int, ObstaclesMsg] = {}  # by seq: the pose names the one in force
+        self.safety = s.safety.enabled  # the safety filter is on: neighbours each tick
+        self._neighbors: dict[int, NeighborsMsg] = {}  # by seq (lockstep: tick k's is used)
         self.tick: TickMsg | None = None
         self.rx_seq = dict.fromkeys(self.leaders, -1)  # newest seq received (before the link)
         self._pending = DelayQueue()
@@ -177,6 +188,31 @@ class AgentNode:
         held[msg.seq] = msg
         if len(held) > MAX_HELD_OBSTACLE_SETS:
             del held[min(held)]
+
+    def on_neighbors(self, msg: NeighborsMsg) -> None:
+        """The UAVs this one senses at tick ``msg.seq`` (the safety filter's input); one
+        naming a UAV of no formation is rejected."""
+        if not self._admit("neighbors", msg.seq, msg.t_s):
+            return
+        if not all(u in self._ids for u in msg.ids):
+            self.rejected["neighbors"] += 1
+            return
+        held = self._neighbors
+        if msg.seq in held or (held and msg.seq < max(held) - self.window):
+            return
+        held[msg.seq] = msg
+        while len(held) > MAX_HELD_OBSTACLE_SETS:
+            del held[min(held)]
+
+    def _neighbors_at(self, seq: int) -> Neighbors:
+        """The sensed UAVs of tick ``seq`` (lockstep), else the newest held (realtime)."""
+        held = self._neighbors
+        m = held.get(seq) if self.lockstep else (held[max(held)] if held else None)
+        if m is None:
+            return Neighbors.empty()
+        k = len(m.ids)
+        return Neighbors(np.zeros(k, dtype=int), np.array(m.pos, dtype=float).reshape(k, 2),
+                         np.array(m.vel, dtype=float).reshape(k, 2))
 
     @property
     def obstacles(self) -> ObstaclesMsg | None:
@@ -276,6 +312,8 @@ class AgentNode:
             return False
         if p.obstacles_seq not in self._obstacles:
             return False
+        if self.safety and k not in self._neighbors:
+            return False
         lost = self.lost
         # a leader lost at tick k-1 published no state of seq k-1 (restarted since: none yet)
         prev = self.prev_lost
@@ -313,12 +351,15 @@ class AgentNode:
             self._obs_src = obs
             self._obs_set = ObstacleSet.from_dicts(list(obs), [o["id"] for o in obs])
         b.on_obstacles(self._obs_set)
+        if self.safety:
+            b.on_neighbors(self._neighbors_at(pose.seq))
         out = b.step(now=now)
         self.steps += 1
         u = out.cmd[0]
         mode, a_m = int(out.mode[0]), float(out.a_m[0])
         cmd = CommandReport(self.uav, pose.seq, pose.t_s, float(u[0]), float(u[1]), float(u[2]),
-                            mode, a_m, float(out.target[0, 0]), float(out.target[0, 1]))
+                            mode, a_m, float(out.target[0, 0]), float(out.target[0, 1]),
+                            int(out.safety[0]) if out.safety is not None else 0)
         stale: tuple[int, ...] = ()
         if out.stale is not None and b.is_follower[0] and out.stale[0].any():  # formation order
             gl = self.batch.leader_idx[0]

@@ -147,6 +147,8 @@ class AgentShell:
                 self._pose_rx = self.loop.time()
         elif kind == "obstacles":
             node.on_obstacles(msg)
+        elif kind == "neighbors":
+            node.on_neighbors(msg)
         elif kind == "tick":
             if node.uav in msg.lost and node.steps == 0:
                 # a restarted process ([[faults.process]]) before the world takes it back
@@ -281,6 +283,8 @@ class AgentShell:
             every = node.lockstep
             mesh.subscribe(keys.pose(opts.uav), self._on_data, every=every)
             mesh.subscribe(keys.obstacles(opts.uav), self._on_data, every=every)
+            if node.safety:  # the other UAVs it senses: the safety filter's input
+                mesh.subscribe(keys.neighbors(opts.uav), self._on_data, every=every)
             mesh.subscribe(keys.tick, self._on_data, every=every)
             for lid in node.leaders:
                 mesh.subscribe_timed(keys.state(lid), self._on_state, rank=self._state_rank(node, lid),

@@ -25,7 +25,7 @@ from typing import Any
 from swarm.core.config import Scenario
 from swarm.core.enums import Engine
 from swarm.core.errors import ConfigError, DecodeError, OutputError, RuntimeFailure
-from swarm.core.messages import ObstaclesMsg, TickMsg, WorldPose
+from swarm.core.messages import NeighborsMsg, ObstaclesMsg, TickMsg, WorldPose
 from swarm.output.rundir import write_run_dir
 from swarm.runtime.lifecycle import die_with_parent, until_signal
 from swarm.wire import codec
@@ -65,6 +65,8 @@ class WorldShell:
         # obstacle sets (sent on change) and ticks never do
         self._pub_pose = {u: mesh.publisher(self.keys.pose(u), reliable=lockstep) for u in ids}
         self._pub_obs = {u: mesh.publisher(self.keys.obstacles(u), reliable=True) for u in ids}
+        self._pub_nb = ({u: mesh.publisher(self.keys.neighbors(u), reliable=lockstep) for u in ids}
+                        if s.safety.enabled else {})
         self._pub_tick = mesh.publisher(self.keys.tick, reliable=True)
         self._wake: asyncio.Future[None] | None = None
         self._bg: set[asyncio.Task[Any]] = set()
@@ -110,6 +112,8 @@ class WorldShell:
                 self._pub_pose[m.uav].put(codec.encode(m))
             elif isinstance(m, ObstaclesMsg):
                 self._pub_obs[m.uav].put(codec.encode(m))
+            elif isinstance(m, NeighborsMsg):
+                self._pub_nb[m.uav].put(codec.encode(m))
             else:
                 assert isinstance(m, TickMsg)
                 self._pub_tick.put(codec.encode(m))

@@ -30,6 +30,7 @@ from swarm.core.formation import formation_from_dict
 from swarm.core.messages import (
     AgentReport,
     CommandReport,
+    NeighborsMsg,
     ObstaclesMsg,
     RunConfig,
     StateMsg,
@@ -37,7 +38,7 @@ from swarm.core.messages import (
     WorldPose,
 )
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 MAX_ITEMS = 4096  # longest list (obstacles, ids, samples) accepted
 UINT_MAX = 2**31 - 1  # every integer field (ids, ticks, counts) at most this
 UINT63_MAX = 2**63 - 1  # the wall clock (ns) at most this
@@ -46,13 +47,15 @@ MAX_ABS = 1e9  # every float at most this in magnitude (m, rad, s, m/s, ...)
 # message (a state is about 200 bytes; a tick lists at most MAX_ITEMS lost ids; a
 # report carries two samples of at most 2000 latencies; a config a whole formation)
 MAX_BYTES = {"state": 2048, "cmd": 2048, "pose": 2048, "obstacles": 1 << 19, "tick": 1 << 16,
+             "neighbors": 1 << 18,
              "report": 1 << 17, "config": 1 << 19, "faults": 1 << 19}
 MAX_PAYLOAD_BYTES = max(MAX_BYTES.values())
 
 _MODES = frozenset(int(m) for m in Mode)
 
 
-Message = StateMsg | CommandReport | WorldPose | ObstaclesMsg | TickMsg | AgentReport | RunConfig
+Message = (StateMsg | CommandReport | WorldPose | ObstaclesMsg | NeighborsMsg | TickMsg | AgentReport
+           | RunConfig)
 
 # ------------------------------------------------------------------ field checks
 Check = Callable[[str, str, Any], Any]
@@ -105,6 +108,12 @@ def _map(kind: str, name: str, v: Any) -> dict[str, Any]:
 def _mode(kind: str, name: str, v: Any) -> int:
     if type(v) is not int or v not in _MODES:
         raise DecodeError(kind, name, f"must be a mode in {sorted(_MODES)}, got {v!r:.40}")
+    return v
+
+
+def _safety(kind: str, name: str, v: Any) -> int:
+    if type(v) is not int or v not in (0, 1, 2):
+        raise DecodeError(kind, name, f"must be 0, 1 or 2, got {v!r:.40}")
     return v
 
 
@@ -175,11 +184,14 @@ _SPECS: dict[str, tuple[type, tuple[tuple[str, Check], ...]]] = {
     "cmd": (CommandReport, (("uav", _uint), ("seq", _uint), ("t_s", _float),
                             ("vx_mps", _float), ("vy_mps", _float), ("w_radps", _float),
                             ("mode", _mode), ("a_m", _float),
-                            ("target_x_m", _float), ("target_y_m", _float))),
+                            ("target_x_m", _float), ("target_y_m", _float),
+                            ("safety", _safety))),
     "pose": (WorldPose, (("uav", _uint), ("seq", _uint), ("t_s", _float), ("x_m", _float),
                          ("y_m", _float), ("psi_rad", _float), ("obstacles_seq", _uint))),
     "obstacles": (ObstaclesMsg, (("uav", _uint), ("seq", _uint), ("t_s", _float),
                                  ("obstacles", _obstacles))),
+    "neighbors": (NeighborsMsg, (("uav", _uint), ("seq", _uint), ("t_s", _float),
+                                 ("ids", _uints), ("pos", _floats), ("vel", _floats))),
     "tick": (TickMsg, (("seq", _uint), ("t_s", _float), ("lost", _uints), ("done", _bool))),
     "report": (AgentReport, (("uav", _uint), ("steps", _uint), ("deadline_misses", _uint),
                              ("step_p99_ms", _float), ("cpu_s", _float), ("rss_mb", _float),
@@ -195,7 +207,8 @@ _NAMES = {k: frozenset(n for n, _ in fs) | {"v", "kind"} for k, (_, fs) in _SPEC
 
 # encoders: how each field's value is put on the wire (plain Python types only)
 _ENC: dict[Check, Callable[[Any], Any]] = {
-    _uint: int, _u63: int, _float: float, _mode: int, _bool: bool, _str: str, _map: dict,
+    _uint: int, _u63: int, _float: float, _mode: int, _safety: int, _bool: bool, _str: str,
+    _map: dict,
     _uints: lambda v: [int(x) for x in v], _floats: lambda v: [float(x) for x in v],
     _obstacles: lambda v: [_enc_obstacle(o) for o in v],
 }
@@ -287,10 +300,26 @@ def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | 
         if name not in obj:
             raise DecodeError(kind, name, "missing")
         values[name] = check(kind, name, obj[name])
+    if kind == "neighbors":
+        _check_neighbors(values)
     if sender is not None and values.get("uav", sender) != sender:
         raise DecodeError(kind, "uav",
                           f"sender id {values['uav']} does not match the key's id {sender}")
     return cls(**values)
+
+
+def _check_neighbors(m: dict[str, Any]) -> None:
+    """ids strictly increasing (formation order, no repeat), not the receiver itself, and
+    two coordinates of position and of velocity per id."""
+    ids = m["ids"]
+    if any(b <= a for a, b in zip(ids, ids[1:], strict=False)):
+        raise DecodeError("neighbors", "ids", "must be strictly increasing")
+    if m["uav"] in ids:
+        raise DecodeError("neighbors", "ids", "lists the receiver itself")
+    for name in ("pos", "vel"):
+        if len(m[name]) != 2 * len(ids):
+            raise DecodeError("neighbors", name, f"must hold 2 numbers per id ({2 * len(ids)}), "
+                              f"got {len(m[name])}")
 
 
 def peek_seq(payload: bytes) -> int | None:

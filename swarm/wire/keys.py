@@ -54,7 +54,7 @@ _ALL = ["put", "delete", "declare_subscriber", "query", "reply", "declare_querya
         "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
 # the router drops larger samples before forwarding them (decoders check again)
 SIZE_LIMITS = {"uav/*/state": 2048, "uav/*/cmd": 2048, "uav/*/pose": 2048,
-               "uav/*/obstacles": 1 << 19, "uav/*/report": 1 << 17, "world/tick": 1 << 16}
+               "uav/*/obstacles": 1 << 19, "uav/*/neighbors": 1 << 18, "uav/*/report": 1 << 17, "world/tick": 1 << 16}
 
 
 def uav_role(uid: int) -> str:
@@ -80,7 +80,8 @@ def acl(ids: Sequence[int], run: str = ALL_RUNS) -> dict[str, Any]:
         # asked for, or answers
         _rule("receive", _ALL, [f"{p}/**"], ("egress",)),
         # world
-        _rule("world-put", ["put"], [f"{p}/uav/*/pose", f"{p}/uav/*/obstacles", f"{p}/world/tick"]),
+        _rule("world-put", ["put"], [f"{p}/uav/*/pose", f"{p}/uav/*/obstacles",
+                                           f"{p}/uav/*/neighbors", f"{p}/world/tick"]),
         _rule("world-token", ["liveliness_token"], [f"{p}/alive/world", f"{p}/alive/world-id/*"]),
         _rule("world-config", ["declare_queryable", "reply"], [f"{p}/world/config"]),
         _rule("world-watch", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
@@ -112,7 +113,8 @@ def acl(ids: Sequence[int], run: str = ALL_RUNS) -> dict[str, Any]:
         rules += [
             _rule(f"{r}-put", ["put"], [f"{p}/uav/{u}/state", f"{p}/uav/{u}/cmd", f"{p}/uav/{u}/report"]),
             _rule(f"{r}-token", ["liveliness_token"], [f"{p}/alive/uav/{u}"]),
-            _rule(f"{r}-own", ["declare_subscriber"], [f"{p}/uav/{u}/pose", f"{p}/uav/{u}/obstacles"]),
+            _rule(f"{r}-own", ["declare_subscriber"], [f"{p}/uav/{u}/pose", f"{p}/uav/{u}/obstacles",
+                                                               f"{p}/uav/{u}/neighbors"]),
             _rule(f"{r}-faults", ["declare_queryable", "reply"], [f"{p}/agent/{u}/faults"]),
         ]
         policies.append({"id": r, "rules": ["receive", "uav-read", "uav-watch", "uav-ask", f"{r}-put",

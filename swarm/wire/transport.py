@@ -120,7 +120,7 @@ def open_session(*, mode: str = "client", connect: Sequence[str] = (),
 
 
 # ------------------------------------------------------------------ keys
-UAV_KINDS = ("state", "cmd", "pose", "obstacles", "report")
+UAV_KINDS = ("state", "cmd", "pose", "obstacles", "neighbors", "report")
 
 
 @dataclass(frozen=True)
@@ -155,6 +155,9 @@ class Keys:
 
     def obstacles(self, uid: int) -> str:
         return self.uav(uid, "obstacles")
+
+    def neighbors(self, uid: int) -> str:
+        return self.uav(uid, "neighbors")
 
     def report(self, uid: int) -> str:
         return self.uav(uid, "report")

@@ -33,6 +33,7 @@ import numpy as np
 
 from swarm.core.agent.avoidance import Avoidance
 from swarm.core.agent.leaders import LeaderCache
+from swarm.core.agent.safety import Neighbors, SafetyFilter, SafetyParams
 from swarm.core.config import AvoidanceConfig, ControlConfig, Scenario
 from swarm.core.enums import Mode
 from swarm.core.faults_config import FaultsConfig
@@ -64,6 +65,7 @@ class AgentParams:
     compensation: bool = False  # predict leaders' present state from stamped messages
     compensation_max_s: float = 1.0  # longest extrapolation of a leader state, s
     stale_after_s: float = math.inf  # a leader state older than this marks the link stale
+    safety: SafetyParams | None = None  # the safety filter (beyond the paper); None: off
 
     @classmethod
     def for_scenario(cls, s: Scenario, *, track_staleness: bool = False,
@@ -81,7 +83,8 @@ class AgentParams:
         return cls(s.control, s.avoidance, s.dt_s if dt_s is None else dt_s, s.leader.speed_mps,
                    compensation=bool(fc is not None and fc.compensation),
                    compensation_max_s=fc.compensation_max_s if fc is not None else 1.0,
-                   stale_after_s=stale)
+                   stale_after_s=stale,
+                   safety=SafetyParams.for_scenario(s) if s.safety.enabled else None)
 
 
 @dataclass
@@ -95,6 +98,7 @@ class StepOutput:
     dy_cmd: Array  # (n,) commanded lateral offset, m
     age_s: Array | None = None  # (n,) age of the oldest leader state used, s (0: root)
     stale: np.ndarray | None = None  # (n, 2) leader column older than stale_after_s
+    safety: np.ndarray | None = None  # (n,) int8 what the safety filter did (None: off)
 
 
 # ---------------------------------------------------------------- per-batch constants
@@ -179,6 +183,8 @@ class AgentBatch:
         self.avoiding = np.zeros(n, dtype=bool)
         self.mode = np.where(self.is_root, int(Mode.LEADER), int(Mode.WAITING))
         self.a_m = np.zeros(n)
+        self.safety = SafetyFilter(n, params.safety) if params.safety is not None else None
+        self.neighbors = Neighbors.empty()
         self._k = _Consts.of(self)
         self._roots = [int(i) for i in np.flatnonzero(self.is_root)]
         self._fol = as_selector(np.flatnonzero(self.is_follower), n)
@@ -216,6 +222,11 @@ class AgentBatch:
     def on_obstacles(self, obstacles: ObstacleSet, sensed: np.ndarray | None = None) -> None:
         """Obstacles and which members sense each (n, M); None: every member senses all."""
         self.avoidance.on_obstacles(obstacles, sensed)
+
+    def on_neighbors(self, nb: Neighbors) -> None:
+        """The other UAVs the members sense (position and velocity, from the world): what
+        the safety filter keeps its distance from."""
+        self.neighbors = nb
 
     def on_leader_state(self, msg: StateMsg, *, now: float, receiver: int | None = None) -> bool:
         """A leader's state message; the newest by ``seq`` wins. Returns True if used.
@@ -271,7 +282,11 @@ class AgentBatch:
             self._step_root(i, target, u, now)
         self.mode = mode
         self.a_m = a_m
-        return StepOutput(u, mode, a_m, target, self.dy_cmd.copy(), age_s, stale)
+        safety = None
+        if self.safety is not None:  # beyond the paper: the CBF-QP filter on (vx, vy)
+            av = self.avoidance
+            safety = self.safety.apply(self.p, self.psi, u, self.neighbors, av.obstacles, av.sensed)
+        return StepOutput(u, mode, a_m, target, self.dy_cmd.copy(), age_s, stale, safety)
 
     def _step_root(self, i: int, target: Array, u: Array, now: float) -> None:
         """The root tracks its reference trajectory (scalar arithmetic: one UAV)."""

@@ -1,0 +1,236 @@
+"""The safety filter (beyond the paper; docs/ALGORITHM.md §11): a control-barrier-function
+QP between the formation law and the actuators.
+
+The paper's conclusions name what its method does not do: keep followers apart while
+they converge, and guarantee the clearance of an obstacle (its future work: "a CBF-QP
+formulation"). This filter does both, for every UAV (the formation's leader too), with
+only what the UAV senses: its own state, the UAVs within ``safety.sensor_range_m``
+(position and velocity, from the world) and its sensed obstacles.
+
+The world moves a UAV with its body-frame velocity command (vx, vy) rotated by its
+heading (Eq 11), so its world velocity v = R(psi) u is linear in u and every barrier
+condition is a linear constraint on u:
+
+- a pair i, j with h = |p_i - p_j|^2 - d_min^2: dh/dt = 2 (p_i - p_j) . (v_i - v_j) >= -gamma h.
+  Reciprocal: each UAV of the pair keeps half of the decay budget against the other's
+  sensed velocity, 2 (p_i - p_j) . (v_i - v_j) >= -gamma h / 2, so the pair holds the
+  condition if both filter, and each alone still keeps dh/dt >= -gamma h / 2 against a
+  neighbour that holds its velocity (one that does not filter, or a lost one hovering);
+- an obstacle with clearance c (signed distance, gradient n) and velocity v_o:
+  n . (v_i - v_o) >= -gamma_obstacle (c - d_safe); the obstacle does not cooperate,
+  so the UAV takes it all.
+
+The command returned is the one closest to the formation law's (vx, vy) that meets every
+constraint inside the input limits (Eq 12's box); the heading rate is the law's. A member
+whose nominal command already meets every constraint is not solved at all (a vectorized
+test over the batch decides), so the filter is exact (the law's command, bit for bit)
+wherever no constraint is near. If the QP is infeasible (the box cannot hold every
+constraint: a neighbour closing faster than the UAV can run), the fallback is the command
+inside the box that minimises the constraints' squared violation plus the distance to
+the law's command (a slack QP), counted as ``FALLBACK``.
+
+Each member's QP is built from its own rows only (elementwise arithmetic, constraints
+in the order of the neighbours' formation index, then of the obstacles'), so a member
+gets the same command in a batch of one (the runtime's agents) as in a batch of all (the
+in-process engine).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import clarabel
+import numpy as np
+from scipy import sparse
+
+from swarm.core.config import Scenario
+from swarm.core.geometry import Array
+from swarm.core.obstacles import ObstacleSet
+
+NOMINAL, FILTERED, FALLBACK = 0, 1, 2  # what the filter did to a member's command
+GRAD_STEP_M = 1e-5  # central-difference step of an obstacle clearance's gradient, m
+SLACK_WEIGHT = 1e3  # weight of the constraints' squared violation in the fallback QP
+DEADLOCK_SLACK = 1e-6  # a pair constraint within this (relative) of its bound binds
+DEADLOCK_MPS = 0.1  # the filter took more than this speed away: turn right (see _solve)
+_P2 = sparse.csc_matrix(np.eye(2))
+_EYE2 = np.eye(2)
+
+
+@dataclass(frozen=True)
+class SafetyParams:
+    """What the filter needs of a scenario (:meth:`for_scenario`)."""
+
+    d_min_m: float
+    d_safe_m: float
+    gamma: float
+    gamma_obstacle: float
+    lo: tuple[float, float]  # (vx_min, -vy_max), Eq 12
+    hi: tuple[float, float]  # (vx_max, vy_max)
+
+    @classmethod
+    def for_scenario(cls, s: Scenario) -> SafetyParams:
+        c, sc = s.control, s.safety
+        return cls(s.d_min_m, s.avoidance.d_safe_m, sc.gamma, sc.gamma_obstacle,
+                   (c.vx_min_mps, -c.vy_max_mps), (c.vx_max_mps, c.vy_max_mps))
+
+
+@dataclass(frozen=True)
+class Neighbors:
+    """The other UAVs the members sense: K entries sorted by (member row, neighbour's
+    formation index); ``p``, ``v`` world-frame position (m) and velocity (m/s)."""
+
+    row: np.ndarray  # (K,) int, the member that senses it
+    p: Array  # (K, 2)
+    v: Array  # (K, 2)
+
+    @staticmethod
+    def empty() -> Neighbors:
+        return Neighbors(np.zeros(0, dtype=int), np.zeros((0, 2)), np.zeros((0, 2)))
+
+
+def _obstacle_velocity(obs: ObstacleSet) -> Array:
+    v = getattr(obs, "velocity", None)
+    return np.zeros((obs.m, 2)) if v is None else np.asarray(v, dtype=float).reshape(obs.m, 2)
+
+
+def obstacle_barrier(obs: ObstacleSet, p: Array) -> tuple[Array, Array]:
+    """Clearance (k, M) of points p (k, 2) and its gradient (k, M, 2) by central
+    differences (any shape :meth:`ObstacleSet.clearance` knows)."""
+    c = obs.clearance(p)
+    k = p.shape[0]
+    step = np.array([[GRAD_STEP_M, 0.0], [0.0, GRAD_STEP_M]])
+    g = np.empty((k, obs.m, 2))
+    for a in range(2):
+        g[..., a] = (obs.clearance(p + step[a]) - obs.clearance(p - step[a])) / (2.0 * GRAD_STEP_M)
+    return c, g
+
+
+class SafetyFilter:
+    """The filter of a batch of n members (:meth:`apply` once per tick)."""
+
+    def __init__(self, n: int, params: SafetyParams) -> None:
+        self.n = n
+        self.params = params
+        self.lo = np.array(params.lo)
+        self.hi = np.array(params.hi)
+        self.solves = 0  # QPs solved so far (members x ticks)
+        self.fallbacks = 0  # of which infeasible: the slack QP's command was used
+        self._settings = clarabel.DefaultSettings()
+        self._settings.verbose = False
+
+    def apply(self, p: Array, psi: Array, u: Array, nb: Neighbors, obs: ObstacleSet,
+              sensed: np.ndarray | None) -> np.ndarray:
+        """Filter the commands ``u`` (n, 3) in place; returns what was done per member
+        (NOMINAL, FILTERED or FALLBACK). ``sensed`` (n, M): which obstacles each member
+        senses (None: all)."""
+        P = self.params
+        n = self.n
+        status = np.zeros(n, dtype=np.int8)
+        c, s = np.cos(psi), np.sin(psi)
+        vw = np.empty((n, 2))  # world velocity of the law's command: R(psi) (vx, vy)
+        vw[:, 0] = c * u[:, 0] - s * u[:, 1]
+        vw[:, 1] = s * u[:, 0] + c * u[:, 1]
+        need = np.zeros(n, dtype=bool)
+        # pairs: a . v_i >= a . v_j - gamma h / 2, a = 2 (p_i - p_j)
+        pa = pb = None
+        if nb.row.size:
+            dp = p[nb.row] - nb.p
+            h = dp[:, 0] * dp[:, 0] + dp[:, 1] * dp[:, 1] - P.d_min_m * P.d_min_m
+            a = 2.0 * dp
+            b = a[:, 0] * nb.v[:, 0] + a[:, 1] * nb.v[:, 1] - 0.5 * P.gamma * h
+            lhs = a[:, 0] * vw[nb.row, 0] + a[:, 1] * vw[nb.row, 1]
+            need[nb.row[lhs < b]] = True
+            pa, pb = a, b
+        # obstacles: n . v_i >= n . v_o - gamma_o (c - d_safe)
+        oa = ob = orows = omask = None
+        if obs.m and (sensed is None or np.count_nonzero(sensed)):
+            orows = np.arange(n) if sensed is None else np.flatnonzero(sensed.any(axis=1))
+            cl, g = obstacle_barrier(obs, p[orows])
+            vo = _obstacle_velocity(obs)
+            ob = (g[..., 0] * vo[:, 0] + g[..., 1] * vo[:, 1]
+                  - P.gamma_obstacle * (cl - P.d_safe_m))
+            lhs = g[..., 0] * vw[orows, 0][:, None] + g[..., 1] * vw[orows, 1][:, None]
+            omask = np.ones(cl.shape, dtype=bool) if sensed is None else sensed[orows]
+            need[orows[((lhs < ob) & omask).any(axis=1)]] = True
+            oa = g
+        if not np.count_nonzero(need):
+            return status
+        # one small QP per member that needs it, from its own rows only
+        prow = nb.row
+        orow_of = {} if orows is None else {int(r): j for j, r in enumerate(orows.tolist())}
+        for i in np.flatnonzero(need).tolist():
+            rows_a: list[Array] = []
+            rows_b: list[Array] = []
+            n_pairs = 0
+            if pa is not None:
+                sel = prow == i
+                rows_a.append(pa[sel])
+                rows_b.append(pb[sel])  # type: ignore[index]
+                n_pairs = int(np.count_nonzero(sel))
+            j = orow_of.get(i)
+            if j is not None:
+                assert oa is not None and ob is not None and omask is not None
+                m = omask[j]
+                rows_a.append(oa[j][m])
+                rows_b.append(ob[j][m])
+            A_w = np.concatenate(rows_a)
+            bb = np.concatenate(rows_b)
+            ci, si = float(c[i]), float(s[i])
+            A = np.empty_like(A_w)  # (R(psi)^T a): the constraint on the body-frame command
+            A[:, 0] = ci * A_w[:, 0] + si * A_w[:, 1]
+            A[:, 1] = -si * A_w[:, 0] + ci * A_w[:, 1]
+            x, st = self._solve(u[i, :2].copy(), A, bb, n_pairs)
+            u[i, 0], u[i, 1] = x
+            status[i] = st
+        return status
+
+    def _solve(self, u_nom: Array, A: Array, b: Array, n_pairs: int = 0
+               ) -> tuple[tuple[float, float], int]:
+        """min |x - u_nom|^2 s.t. A x >= b, lo <= x <= hi; the slack QP if infeasible.
+
+        Deadlock (a UAV behind another on the line to its slot: the constraint only slows
+        it, never sends it round): if a pair constraint binds, the QP is solved again with
+        the law's command turned to the right of that pair's normal by the speed the first
+        solve took away (the right-hand rule; both UAVs of a pair turn the same way, so
+        they pass each other)."""
+        x, st = self._qp(u_nom, A, b)
+        if n_pairs and st == FILTERED:
+            slack = A[:n_pairs] @ np.array(x) - b[:n_pairs]
+            j = int(np.argmin(slack))
+            lost = float(np.hypot(x[0] - u_nom[0], x[1] - u_nom[1]))
+            if slack[j] <= DEADLOCK_SLACK * max(1.0, abs(float(b[j]))) and lost > DEADLOCK_MPS:
+                nrm = A[j] / float(np.hypot(A[j, 0], A[j, 1]))
+                # the normal (pointing away from the neighbour, against the approach)
+                # turned counter-clockwise: the approach direction's right
+                tangent = np.array([-nrm[1], nrm[0]])
+                x, st = self._qp(u_nom + lost * tangent, A, b, count=False)
+        return x, st
+
+    def _qp(self, u_nom: Array, A: Array, b: Array, count: bool = True
+            ) -> tuple[tuple[float, float], int]:
+        if count:
+            self.solves += 1
+        m = A.shape[0]
+        G = np.vstack([-A, _EYE2, -_EYE2])
+        h = np.concatenate([-b, self.hi, -self.lo])
+        r = clarabel.DefaultSolver(_P2, -u_nom, sparse.csc_matrix(G), h,
+                                   [clarabel.NonnegativeConeT(m + 4)], self._settings).solve()
+        if r.status == clarabel.SolverStatus.Solved:
+            x = np.clip(np.array(r.x), self.lo, self.hi)
+            return (float(x[0]), float(x[1])), FILTERED
+        # fallback: variables (x, sigma >= 0), A x + sigma >= b, weight SLACK_WEIGHT on sigma
+        if count:
+            self.fallbacks += 1
+        Pm = sparse.diags(np.concatenate([[1.0, 1.0], np.full(m, SLACK_WEIGHT)])).tocsc()
+        q = np.concatenate([-u_nom, np.zeros(m)])
+        Im = np.eye(m)
+        G = np.block([[-A, -Im], [np.zeros((m, 2)), -Im], [_EYE2, np.zeros((2, m))],
+                      [-_EYE2, np.zeros((2, m))]])
+        h = np.concatenate([-b, np.zeros(m), self.hi, -self.lo])
+        r = clarabel.DefaultSolver(Pm, q, sparse.csc_matrix(G), h,
+                                   [clarabel.NonnegativeConeT(2 * m + 4)], self._settings).solve()
+        if r.status in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved):
+            x = np.clip(np.array(r.x[:2]), self.lo, self.hi)
+            return (float(x[0]), float(x[1])), FALLBACK
+        x = np.clip(np.zeros(2), self.lo, self.hi)  # the solver failed: as slow as the box allows
+        return (float(x[0]), float(x[1])), FALLBACK

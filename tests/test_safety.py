@@ -1,0 +1,224 @@
+"""The safety filter (issue 11, part 2; docs/ALGORITHM.md §11): the QP against hand-computed
+solutions, neighbour sensing against brute force, the acceptance over the paper's
+scenarios from a take-off cluster, and the same commands in every engine."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import child_env, swarm_cmd
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from timeseries_util import assert_same_timeseries
+
+from swarm.core.agent.safety import FALLBACK, FILTERED, NOMINAL, Neighbors, SafetyFilter, SafetyParams
+from swarm.core.config import load_scenario
+from swarm.core.obstacles import ObstacleSet
+from swarm.engines.inproc import run_inprocess
+from swarm.output.rundir import write_timeseries
+from world.neighbors import NeighborSensor
+
+P = SafetyParams(d_min_m=1.0, d_safe_m=3.0, gamma=4.0, gamma_obstacle=4.0, lo=(-3.0, -4.0), hi=(8.0, 4.0))
+NO_OBS = ObstacleSet.empty()
+TOL_M = 0.03  # the discrete step: a few centimetres below the continuous-time bound
+
+
+def one(p: list[float], psi: float, u: list[float], nb: Neighbors, obs: ObstacleSet = NO_OBS,
+        params: SafetyParams = P) -> tuple[np.ndarray, int, SafetyFilter]:
+    f = SafetyFilter(1, params)
+    cmd = np.array([u], dtype=float)
+    st_ = f.apply(np.array([p], dtype=float), np.array([psi]), cmd, nb, obs, None)
+    return cmd[0], int(st_[0]), f
+
+
+def nb_of(*rows: tuple[float, float, float, float]) -> Neighbors:
+    a = np.array(rows, dtype=float).reshape(-1, 4)
+    return Neighbors(np.zeros(len(a), dtype=int), a[:, :2], a[:, 2:])
+
+
+# ------------------------------------------------------------------ the QP, by hand
+def test_far_neighbour_leaves_the_command_bit_for_bit() -> None:
+    u = [7.3, -1.1, 0.2]
+    cmd, st_, f = one([0.0, 0.0], 0.3, u, nb_of((20.0, 0.0, 0.0, 0.0)))
+    assert st_ == NOMINAL and cmd.tolist() == u and f.solves == 0
+
+
+def test_head_on_pair_is_slowed_to_the_barrier() -> None:
+    """UAV at 0 flying +x at 8 m/s towards a hovering neighbour 3 m ahead: with
+    h = 9 - 1 = 8 and a = 2 (p_i - p_j) = (-6, 0), the constraint a . v >= -gamma h / 2
+    is -6 vx >= -16, vx <= 8/3 m/s; the closest command keeps vy = 0 (then the right-hand
+    turn adds speed along the tangent, which the constraint does not limit)."""
+    cmd, st_, _ = one([0.0, 0.0], 0.0, [8.0, 0.0, 0.5], nb_of((3.0, 0.0, 0.0, 0.0)))
+    assert st_ == FILTERED
+    assert cmd[0] == pytest.approx(8.0 / 3.0, abs=1e-6)
+    assert cmd[1] < -1.0  # turned to the right of the normal (-y for a neighbour ahead)
+    assert cmd[2] == 0.5  # the heading rate is the law's
+
+
+def test_body_frame_rotation_of_the_constraint() -> None:
+    """Same geometry with the UAV heading +y (psi = pi/2) and the neighbour 3 m north: the
+    body x axis points at it, so the same bound lands on vx."""
+    cmd, st_, _ = one([0.0, 0.0], math.pi / 2, [8.0, 0.0, 0.0], nb_of((0.0, 3.0, 0.0, 0.0)))
+    assert st_ == FILTERED and cmd[0] == pytest.approx(8.0 / 3.0, abs=1e-6)
+
+
+def test_obstacle_barrier_uses_its_velocity() -> None:
+    """A circle of radius 1 centred 5 m ahead (clearance 4, d_safe 3): n = (-1, 0), so
+    -vx >= -gamma_o (4 - 3) + n . v_o. Static: vx <= 4; the obstacle coming at 2 m/s
+    (v_o = (-2, 0), n . v_o = 2): vx <= 2."""
+    obs = ObstacleSet.from_dicts([{"shape": "circle", "center": [5.0, 0.0], "radius_m": 1.0}])
+    cmd, st_, _ = one([0.0, 0.0], 0.0, [8.0, 0.0, 0.0], Neighbors.empty(), obs)
+    assert st_ == FILTERED and cmd[0] == pytest.approx(4.0, abs=1e-5) and cmd[1] == pytest.approx(0.0, abs=1e-5)
+    moving = ObstacleSet(obs.kind, obs.center, obs.radius, obs.half, obs.angle, obs.ids)
+    object.__setattr__(moving, "velocity", np.array([[-2.0, 0.0]]))
+    cmd, st_, _ = one([0.0, 0.0], 0.0, [8.0, 0.0, 0.0], Neighbors.empty(), moving)
+    assert st_ == FILTERED and cmd[0] == pytest.approx(2.0, abs=1e-5)
+
+
+def test_infeasible_box_falls_back_and_counts() -> None:
+    """A neighbour 1.2 m ahead closing at 10 m/s: the UAV would have to fly backwards
+    faster than vx_min = -3 m/s. The fallback command is inside the box, as far back as
+    it goes, and counted."""
+    cmd, st_, f = one([0.0, 0.0], 0.0, [2.0, 0.0, 0.0], nb_of((1.2, 0.0, -10.0, 0.0)))
+    assert st_ == FALLBACK and f.fallbacks == 1
+    assert cmd[0] == pytest.approx(-3.0, abs=1e-3) and -4.0 - 1e-9 <= cmd[1] <= 4.0 + 1e-9
+
+
+def test_same_member_same_command_in_a_batch_of_one_and_of_all() -> None:
+    rng = np.random.default_rng(3)
+    n = 12
+    p = rng.uniform(-4, 4, (n, 2))
+    psi = rng.uniform(-math.pi, math.pi, n)
+    u = np.column_stack([rng.uniform(-3, 8, n), rng.uniform(-4, 4, n), rng.uniform(-1, 1, n)])
+    v = rng.uniform(-3, 3, (n, 2))
+    sensor = NeighborSensor(n, 5.0)
+    i, j = sensor.sense(p)
+    all_u = u.copy()
+    status = SafetyFilter(n, P).apply(p, psi, all_u, Neighbors(i, p[j], v[j]), NO_OBS, None)
+    assert (status > 0).sum() >= 3  # the case does constrain several
+    for r in range(n):
+        js = j[i == r]
+        one_u = u[r:r + 1].copy()
+        SafetyFilter(1, P).apply(p[r:r + 1], psi[r:r + 1], one_u,
+                                 Neighbors(np.zeros(js.size, dtype=int), p[js], v[js]), NO_OBS, None)
+        assert one_u[0].tolist() == all_u[r].tolist()
+
+
+# ------------------------------------------------------------------ neighbour sensing
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(2, 120), spread=st.floats(1.0, 200.0), seed=st.integers(0, 2**31 - 1))
+def test_neighbour_sensing_equals_brute_force(n: int, spread: float, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    sensor = NeighborSensor(n, 10.0, skin_m=4.0)
+    p = rng.uniform(-spread, spread, (n, 2))
+    for _ in range(5):  # moves below and above half the skin: kept and rebuilt lists
+        i, j = sensor.sense(p)
+        d = np.hypot(*(p[:, None, :] - p[None, :, :]).transpose(2, 0, 1))
+        bi, bj = np.nonzero((d <= 10.0) & ~np.eye(n, dtype=bool))
+        assert list(zip(i.tolist(), j.tolist(), strict=True)) == list(zip(bi.tolist(), bj.tolist(), strict=True))
+        p = p + rng.uniform(-1.5, 1.5, (n, 2))
+
+
+# ------------------------------------------------------------------ acceptance, in-process
+SCENARIOS = ["v-straight", "v-circle", "hex-straight", "hex-circle"]
+SEEDS = [1, 2, 3, 21]
+
+
+def _sweep(on: bool) -> dict[str, list[dict]]:
+    out: dict[str, list[dict]] = {}
+    for name in SCENARIOS:
+        out[name] = []
+        for seed in SEEDS:
+            s = load_scenario(name, ["init.spread_m=15", f"safety.enabled={str(on).lower()}"], seed=seed)
+            r = run_inprocess(s)
+            m = dict(r.metrics, min_clearance=float(r.recorder.clearance.min()))
+            out[name].append(m)
+    return out
+
+
+@pytest.fixture(scope="module")
+def sweeps() -> tuple[dict[str, list[dict]], dict[str, list[dict]]]:
+    return _sweep(False), _sweep(True)
+
+
+def test_filter_keeps_pairs_apart_and_obstacles_clear(sweeps) -> None:
+    off, on = sweeps
+    for name in SCENARIOS:
+        for m in on[name]:
+            assert m["min_interagent_distance_m"] >= 1.0 - TOL_M, (name, m["min_interagent_distance_m"])
+            assert m["inter_uav_collisions"] == 0
+            assert m["min_clearance"] >= 3.0 - TOL_M, (name, m["min_clearance"])
+    # the same runs without the filter: near-misses and UAV 5 of v-straight inside d_safe
+    assert min(m["min_interagent_distance_m"] for ms in off.values() for m in ms) < 1.0 - TOL_M
+    assert sum(m["inter_uav_collisions"] for ms in off.values() for m in ms) > 0
+    assert min(m["min_clearance"] for m in off["v-straight"]) < 3.0 - TOL_M
+
+
+def test_filter_costs_at_most_a_second_of_convergence(sweeps) -> None:
+    off, on = sweeps
+    for name in SCENARIOS:
+        c_off = [m["convergence_time_s"] for m in off[name]]
+        c_on = [m["convergence_time_s"] for m in on[name]]
+        assert None not in c_off and None not in c_on, name
+        assert float(np.median(c_on)) <= float(np.median(c_off)) + 1.0, (name, c_off, c_on)
+
+
+def test_filter_is_exact_where_no_constraint_comes_near() -> None:
+    """straight-clear from the default start: the formation's own distances are far above
+    d_min and no obstacle: the filter never solves, the run is the paper's to the bit."""
+    a = run_inprocess(load_scenario("straight-clear"))
+    b = run_inprocess(load_scenario("straight-clear", ["safety.enabled=true"]))
+    assert b.metrics["safety_filtered_s"] == 0.0 and "safety_filtered_s" not in a.metrics
+    assert b.metrics["mean_deviation_clear_m"] == a.metrics["mean_deviation_clear_m"]
+    assert np.array_equal(a.recorder.x, b.recorder.x) and np.array_equal(a.recorder.y, b.recorder.y)
+
+
+def test_bad_d_min_is_one_line_exit_2(tmp_path: Path) -> None:
+    p = subprocess.run(swarm_cmd("run", "v-straight", "--set", "safety.d_min_m=0.4", "--out",
+                                 str(tmp_path / "r")), env=child_env(), capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 2 and "safety.d_min_m" in p.stderr and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and not (tmp_path / "r").exists()
+
+
+# ------------------------------------------------------------------ every engine
+@pytest.mark.slow
+@pytest.mark.timeout(150)
+def test_lockstep_with_the_filter_equals_inprocess(tmp_path: Path, no_orphans: None) -> None:
+    """hex-straight from a take-off cluster (seed 21: three contacts without the filter):
+    the world's neighbour messages and the agents' filters give the in-process run."""
+    sets = ["init.spread_m=15", "safety.enabled=true", "duration_s=8"]
+    r = run_inprocess(load_scenario("hex-straight", sets, seed=21))
+    assert r.metrics["safety_filtered_s"] > 1.0  # the filter does act
+    ref = tmp_path / "ref.csv"
+    write_timeseries(ref, r)
+    out = tmp_path / "run"
+    args = [a for s in sets for a in ("--set", s)]
+    res = subprocess.run(swarm_cmd("run", "hex-straight", "--engine", "lockstep", "--seed", "21",
+                                   "--out", str(out), "--no-figures", "--no-record", "--quiet", *args),
+                         env=child_env(), capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert_same_timeseries(ref, out / "timeseries.csv")
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["safety_filtered_s"] == r.metrics["safety_filtered_s"]
+    assert m["inter_uav_collisions"] == 0 and not any(m["rejected_messages"].values())
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(150)
+def test_realtime_with_the_filter_keeps_pairs_apart(tmp_path: Path, no_orphans: None) -> None:
+    out = tmp_path / "run"
+    res = subprocess.run(swarm_cmd("run", "hex-straight", "--engine", "realtime", "--seed", "21",
+                                   "--out", str(out), "--no-figures", "--no-record", "--quiet",
+                                   "--set", "init.spread_m=15", "--set", "safety.enabled=true",
+                                   "--set", "duration_s=8"),
+                         env=child_env(), capture_output=True, text=True, timeout=120)
+    m = json.loads((out / "metrics.json").read_text())
+    assert res.returncode in (0, 1), res.stderr  # 1: a degraded verdict on a loaded machine
+    assert m["safety_filtered_s"] > 0.5
+    assert m["min_interagent_distance_m"] >= 1.0 - 0.1  # realtime: one control period of lag more

@@ -1,0 +1,64 @@
+"""What each UAV senses of the other UAVs (docs/PROTOCOL.md, "neighbors"): every UAV whose
+centre lies within ``safety.sensor_range_m``, with its position and velocity, as the world
+knows them at a tick. The in-process engine hands the result to the batch, the world
+node sends each UAV its own part; both come from :meth:`NeighborSensor.sense`, so every
+engine senses the same neighbours.
+
+Pairs are found with a Verlet list: candidate pairs within ``range + skin`` from a k-d
+tree (scipy's ``cKDTree``), rebuilt only once some UAV has moved more than half the skin
+since the last build; each tick then tests the candidates' exact distance. The set sensed
+is the same whatever the rebuild times (the candidates always hold every pair in range).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from swarm.core.geometry import Array
+
+SMALL_N = 48  # below this many UAVs, every pair is tested each tick (no tree)
+
+
+class NeighborSensor:
+    """Neighbour sensing of N UAVs within ``range_m``; ``skin_m``: the Verlet list's margin."""
+
+    def __init__(self, n: int, range_m: float, skin_m: float | None = None) -> None:
+        self.n = n
+        self.range_m = float(range_m)
+        self.skin_m = float(skin_m) if skin_m is not None else max(2.0, 0.5 * self.range_m)
+        self._r2 = self.range_m * self.range_m
+        self._built_at: Array | None = None
+        self._cand = np.zeros((0, 2), dtype=np.int64)
+        self.rebuilds = 0
+        if n < SMALL_N:
+            iu = np.triu_indices(n, 1)
+            self._cand = np.stack(iu, -1).astype(np.int64)
+
+    def _candidates(self, p: Array) -> np.ndarray:
+        if self.n < SMALL_N:
+            return self._cand
+        b = self._built_at
+        if b is not None:
+            d = p - b
+            moved2 = float((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]).max()) if self.n else 0.0
+            if moved2 * 4.0 <= self.skin_m * self.skin_m:
+                return self._cand
+        self._cand = cKDTree(p).query_pairs(self.range_m + self.skin_m, output_type="ndarray")
+        self._built_at = p.copy()
+        self.rebuilds += 1
+        return self._cand
+
+    def sense(self, p: Array) -> tuple[np.ndarray, np.ndarray]:
+        """(i, j): every ordered pair of UAVs (formation indices) within range of each
+        other at positions ``p`` (N, 2), sorted by i then j."""
+        c = self._candidates(p)
+        if c.shape[0] == 0:
+            e = np.zeros(0, dtype=np.int64)
+            return e, e
+        d = p[c[:, 0]] - p[c[:, 1]]
+        near = c[d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= self._r2]
+        i = np.concatenate([near[:, 0], near[:, 1]])
+        j = np.concatenate([near[:, 1], near[:, 0]])
+        order = np.lexsort((j, i))
+        return i[order], j[order]
