@@ -85,7 +85,7 @@ class AvoidanceConfig:
 
 @dataclass
 class SafetyConfig:
-    """The safety filter on the commanded velocity (beyond the paper; docs/ALGORITHM.md §11):
+    """The safety filter on the commanded velocity (beyond the paper; docs/ALGORITHM.md §14):
     a control-barrier-function QP between the formation law and the actuators."""
 
     enabled: bool = _f(False, "filter every UAV's command (off: the paper's behaviour)")

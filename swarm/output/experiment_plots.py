@@ -35,6 +35,7 @@ from swarm.output.results import layer_column, layer_columns  # noqa: E402
 DELAY, LOSS, MODEL, COMP, NOISE, FORM = ("faults.delay_ms", "faults.loss", "faults.loss_model",
                                          "faults.compensation", "faults.noise_pos_m", "formation")
 HOLD_METRIC = "max_deviation_clear_m"  # per-UAV formation-holding peak, per layer in results rows
+SPREAD, SAFETY = "init.spread_m", "safety.enabled"
 SCENARIO_COLOURS = ("#1f77b4", "#ff7f0e", "#9467bd", "#8c564b", "#17becf", "#e377c2", "#bcbd22", "#7f7f7f")
 LINESTYLES = ("-", "--", ":", "-.")
 MARKERS = ("o", "s", "^", "D", "v", "P")
@@ -230,7 +231,8 @@ def _status_handles(fig: Figure, spread: str) -> list[Artist]:
 
 
 def series_figure(rows: list[dict[str, Any]], grid: list[str], x: str, split: list[str], xlabel: str,
-                  scale: float = 1.0) -> tuple[Figure, dict[str, Any]]:
+                  scale: float = 1.0, metrics: Sequence[tuple[str, str]] = SERIES_METRICS
+                  ) -> tuple[Figure, dict[str, Any]]:
     """Formation-holding deviation (peak, mean) and the minimum inter-UAV distance before
     convergence against grid key ``x``: colour by scenario, line style and marker by the
     ``split`` keys, the other grid keys at their baseline. Returns the figure and baselines."""
@@ -238,9 +240,9 @@ def series_figure(rows: list[dict[str, Any]], grid: list[str], x: str, split: li
     sel = _baseline(rows, grid, {x, *split}, base)
     scenarios = sorted({r["scenario"] for r in sel})
     enc = Encoding.of(sel, split, colour=False)
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5), dpi=110, layout="constrained")
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 4.5), dpi=110, layout="constrained")
     xs_all = sorted({_num(r[x]) for r in sel})
-    for ax, (y, label) in zip(axes, SERIES_METRICS, strict=True):
+    for ax, (y, label) in zip(axes, metrics, strict=True):
         for si, scen in enumerate(scenarios):
             groups: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
             for r in sel:
@@ -267,6 +269,22 @@ def _series_plot(rows: list[dict[str, Any]], grid: list[str], x: str, split: lis
                  path: Path, xlabel: str, scale: float = 1.0) -> None:
     fig, base = series_figure(rows, grid, x, split, xlabel, scale)
     _finish(fig, path, f"median over seeds; {HOLDING}", grid, base, {x, *split})
+
+
+SAFETY_METRICS = (("min_interagent_distance_m", "min inter-UAV distance over the run [m]"),
+                  ("inter_uav_collisions", "inter-UAV contact episodes"),
+                  ("convergence_time_s", "convergence time [s]"))
+
+
+def _safety_plot(rows: list[dict[str, Any]], grid: list[str], path: Path) -> None:
+    """The safety filter on and off against the take-off spread (``swarm experiment safety``)."""
+    fig, base = series_figure(rows, grid, SPREAD, [SAFETY], "initial spread around the slot [m]",
+                              metrics=SAFETY_METRICS)
+    for ax in fig.axes[:1]:
+        ax.axhline(1.0, color="#d62728", lw=0.8, ls="--")
+        ax.text(0.01, 1.0, " twice the body radius (d_min)", color="#d62728", fontsize=8, va="bottom",
+                transform=ax.get_yaxis_transform())
+    _finish(fig, path, "median over seeds", grid, base, {SPREAD, SAFETY})
 
 
 def _text_colour(rgba: Sequence[float]) -> str:
@@ -440,6 +458,10 @@ def plot_experiment(rows: list[dict[str, Any]], grid: list[str], out: Path) -> l
     if DELAY in grid and LOSS in grid:
         p = out / "heatmap_delay_loss.png"
         _heatmap(rows, grid, p)
+        made.append(p)
+    if SPREAD in grid and SAFETY in grid:
+        p = out / "safety_vs_spread.png"
+        _safety_plot(rows, grid, p)
         made.append(p)
     if has_layers(rows):
         p = out / "deviation_by_layer.png"

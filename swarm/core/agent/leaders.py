@@ -2,7 +2,7 @@
 
 Column 0 holds leader a, column 1 leader b (b == a for one leader; the root's rows hold
 themselves, always "known"). The newest state by ``seq`` wins. With delay compensation
-(beyond the paper, docs/ALGORITHM.md §11) the cache also estimates each leader's velocity
+(beyond the paper, docs/ALGORITHM.md §14) the cache also estimates each leader's velocity
 and yaw rate from its last two stamped states.
 
 Arrays are stored leader-major, ``(2, n, ...)``: the follower law reads leader a's and

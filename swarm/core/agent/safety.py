@@ -1,4 +1,4 @@
-"""The safety filter (beyond the paper; docs/ALGORITHM.md §11): a control-barrier-function
+"""The safety filter (beyond the paper; docs/ALGORITHM.md §14): a control-barrier-function
 QP between the formation law and the actuators.
 
 The paper's conclusions name what its method does not do: keep followers apart while
