@@ -21,6 +21,8 @@ LAYERS = [("swarm.core", 0), ("world", 1), ("faults", 1), ("swarm.wire", 1), ("s
           ("swarm.experiment", 4), ("swarm.run", 4), ("swarm.__main__", 4), ("swarm", 4)]
 # what the control core may use beside the standard library
 CORE_THIRD_PARTY = {"numpy"}
+# and, in one module each, a numerical library without I/O: the safety filter's QP solver
+CORE_SOLVERS = {"swarm.core.agent.safety": {"clarabel", "scipy"}}
 
 
 def layer(mod: str) -> int | None:
@@ -68,7 +70,8 @@ def test_imports_point_down(mod: str) -> None:
         if theirs is None:  # third party or standard library
             if mine == 0:
                 root = dep.split(".")[0]
-                assert root in CORE_THIRD_PARTY or root in __import__("sys").stdlib_module_names, (
+                allowed = CORE_THIRD_PARTY | CORE_SOLVERS.get(mod, set())
+                assert root in allowed or root in __import__("sys").stdlib_module_names, (
                     f"the control core imports {dep}")
             continue
         assert theirs <= mine, f"{mod} (layer {mine}) imports {dep} (layer {theirs})"
