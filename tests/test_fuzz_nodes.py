@@ -98,10 +98,7 @@ def feed_agent(node: AgentNode, kind: str, d: dict[str, Any], now: float) -> Non
     """What the agent's shell does with a decoded sample (swarm/runtime/agent_proc.py)."""
     sender = d.get("uav") if kind == "state" else node.uav if kind in ("pose", "obstacles") else None
     if kind == "neighbors":  # for this UAV, not naming it
-        keep = [j for j, u in enumerate(d["ids"]) if u != node.uav]
-        d = {**d, "uav": node.uav, "ids": [d["ids"][j] for j in keep],
-             "pos": [d["pos"][2 * j + a] for j in keep for a in (0, 1)],
-             "vel": [d["vel"][2 * j + a] for j in keep for a in (0, 1)]}
+        d = {**keep_ids(d, lambda u: u != node.uav), "uav": node.uav}
         sender = node.uav
     if kind == "state" and sender not in node.leaders and node.leaders:  # (the leader gets them too)
         d = {**d, "uav": node.leaders[0]}
@@ -124,13 +121,13 @@ def feed_agent(node: AgentNode, kind: str, d: dict[str, Any], now: float) -> Non
         node.on_leader_state(m, wire(kind, d), now=m.t_s if node.lockstep else now)
 
 
-def in_formation(d: dict[str, Any]) -> dict[str, Any]:
-    """A neighbours message keeping only the ids of the formation (for a preamble that
-    must be accepted)."""
-    keep = [j for j, u in enumerate(d["ids"]) if u in IDS]
-    return {**d, "ids": [d["ids"][j] for j in keep],
-            "pos": [d["pos"][2 * j + a] for j in keep for a in (0, 1)],
-            "vel": [d["vel"][2 * j + a] for j in keep for a in (0, 1)]}
+def keep_ids(d: dict[str, Any], keep: Any) -> dict[str, Any]:
+    """A neighbours message with only the ids for which ``keep(id)`` holds (and their
+    positions and velocities)."""
+    js = [j for j, u in enumerate(d["ids"]) if keep(u)]
+    return {**d, "ids": [d["ids"][j] for j in js],
+            "pos": [d["pos"][2 * j + a] for j in js for a in (0, 1)],
+            "vel": [d["vel"][2 * j + a] for j in js for a in (0, 1)]}
 
 
 def check_outputs(node: AgentNode) -> None:
@@ -162,7 +159,7 @@ def test_agent_takes_any_accepted_message(engine: Engine, uav: int, safety: bool
     # tick 0 with a fuzzed pose, obstacle set and neighbours of its own: the batch steps on them
     zero = {"seq": 0, "t_s": 0.0}
     preamble = [("tick", {**zero, "lost": [], "done": False}), ("obstacles", {**first[1], **zero, "uav": uav}),
-                ("neighbors", {**in_formation(first[2]), **zero}),
+                ("neighbors", {**keep_ids(first[2], lambda u: u in IDS), **zero}),
                 ("pose", {**first[0], **zero, "uav": uav, "obstacles_seq": 0})]
     for kind, d in [*preamble, *msgs]:
         feed_agent(node, kind, d, now)

@@ -192,12 +192,7 @@ def test_agents_leave_a_world_with_another_identity_and_the_run_fails(router: st
 def test_the_world_waits_for_reports_while_their_agents_are_up_and_no_longer() -> None:
     s = load_scenario("v-straight", ["duration_s=0.2"])
     bus = FakeBus(s, 0)
-    w = bus.world
-    # fly to the end without the FakeBus's own reports
-    while not w.finished_ticks:
-        for a in w.poll(bus.now):
-            bus._perform(a)
-        bus._agents_step()
+    w = bus.fly_ticks()
     for uid in (1, 2, 3):
         w.on_message("report", rep(uid), now=bus.now)
     assert not w.finished and w.timer() == pytest.approx(bus.now + 20.0)  # 4 and 5 are still up
@@ -215,11 +210,7 @@ def test_the_world_waits_for_reports_while_their_agents_are_up_and_no_longer() -
 def test_a_report_overtaken_by_its_agents_token_still_counts() -> None:
     s = load_scenario("v-straight", ["duration_s=0.2"])
     bus = FakeBus(s, 0)
-    w = bus.world
-    while not w.finished_ticks:
-        for a in w.poll(bus.now):
-            bus._perform(a)
-        bus._agents_step()
+    w = bus.fly_ticks()
     for uid in (1, 2, 3, 4):
         w.on_message("report", rep(uid), now=bus.now)
     w.on_alive(5, False, now=bus.now)  # its token's end came first

@@ -120,6 +120,16 @@ class FakeBus:
                     codec.encode_fault_counters(n.uav, n.link.counters())), now=self.now)
             w.counters_collected(now=self.now)
 
+    def fly_ticks(self) -> WorldNode:
+        """Run every tick, without the agents' end-of-run reports (the world then waits
+        for them)."""
+        w = self.world
+        while not w.finished_ticks:
+            for a in w.poll(self.now):
+                self._perform(a)
+            self._agents_step()
+        return w
+
     def fly(self, lose_at: dict[int, int] | None = None) -> WorldNode:
         """Run to the end; ``lose_at``: uav -> the tick at which its process dies."""
         lose_at = dict(lose_at or {})

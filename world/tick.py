@@ -58,8 +58,8 @@ class Ticker:
                safety: np.ndarray | None = None) -> None:
         """End tick k: lost UAVs hover and are recorded as such, the ledger counts the
         tick's stale links (``stale``: per UAV, None when not tracked), the world records
-        tick k and integrates to k + 1. ``cmd``, ``mode``, ``target`` and ``a_m`` may be
-        modified in place."""
+        tick k and integrates to k + 1. ``cmd``, ``mode``, ``target``, ``a_m`` and ``safety``
+        (what the safety filter did per UAV; None when it is off) may be modified in place."""
         led = self.ledger
         if stale is not None:
             led.observe_stale(self.sim.t, stale)

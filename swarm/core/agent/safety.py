@@ -155,18 +155,19 @@ class SafetyFilter:
             oa = g
         if not np.count_nonzero(need):
             return status
-        # one small QP per member that needs it, from its own rows only
-        prow = nb.row
+        # one small QP per member that needs it, from its own rows only (nb.row is sorted:
+        # a member's pairs are one slice)
+        cut = np.searchsorted(nb.row, np.arange(n + 1)) if pa is not None else None
         orow_of = {} if orows is None else {int(r): j for j, r in enumerate(orows.tolist())}
         for i in np.flatnonzero(need).tolist():
             rows_a: list[Array] = []
             rows_b: list[Array] = []
             n_pairs = 0
-            if pa is not None:
-                sel = prow == i
-                rows_a.append(pa[sel])
-                rows_b.append(pb[sel])  # type: ignore[index]
-                n_pairs = int(np.count_nonzero(sel))
+            if cut is not None:
+                lo, hi = int(cut[i]), int(cut[i + 1])
+                rows_a.append(pa[lo:hi])  # type: ignore[index]
+                rows_b.append(pb[lo:hi])  # type: ignore[index]
+                n_pairs = hi - lo
             j = orow_of.get(i)
             if j is not None:
                 assert oa is not None and ob is not None and omask is not None
