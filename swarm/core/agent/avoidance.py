@@ -2,8 +2,12 @@
 ``|y_obs|``, the lateral distance from each member's reference line to the nearest
 obstacle point on its side inside its longitudinal window (docs/ALGORITHM.md §7).
 
-Obstacles are circles and rotated rectangles (:class:`swarm.core.obstacles.ObstacleSet`);
-their geometry is gathered once per obstacle set (:class:`ObstacleGeometry`). Above a
+Obstacles are circles, rotated rectangles and convex polygons
+(:class:`swarm.core.obstacles.ObstacleSet`; a rectangle is a polygon of 4 corners, and the
+polygon code is the rectangle code with any number of corners); their geometry is
+gathered once per obstacle set (:class:`ObstacleGeometry`): a moving obstacle's set is a
+new one each tick, and the mode sees its geometry at that tick (the paper's mode knows
+no velocity: its future work). Above a
 few (member, obstacle) pairs the extents are computed as whole arrays; below, in Python
 floats with the same arithmetic operation by operation (so the same values), skipping
 the pairs that cannot change a member's mode.
@@ -16,7 +20,7 @@ import math
 import numpy as np
 
 from swarm.core.geometry import Array, as_selector
-from swarm.core.obstacles import ObstacleSet
+from swarm.core.obstacles import RECT, ObstacleSet
 
 _INF = np.inf
 # 0-d arrays: numpy combines them with arrays faster than Python floats
@@ -48,12 +52,13 @@ def _circle_extent(cx0: Array, cy0: Array, r2: Array, origin: Array, c: Array, s
 
 
 def _rect_extent(ex: Array, ey: Array, origin: Array, c: Array, s: Array, ns: Array, cs: Array,
-                 xlh: Array) -> tuple[Array, Array]:
-    """Lateral range (k, Mr) of rects inside each member's strip ``xlh`` (2, k, 1) =
-    [xl, xh]: over the corners inside the strip and the crossings of its two
-    boundaries by the edges. ``ex``, ``ey`` (2, 1, 4 Mr): x and y of each rect's four
-    corners (row 0) and of the next corner counter-clockwise (row 1), so that an
-    edge's two ends are whole (k, 4 Mr) arrays."""
+                 xlh: Array, nv: int = 4) -> tuple[Array, Array]:
+    """Lateral range (k, Mr) of rects and convex polygons inside each member's strip
+    ``xlh`` (2, k, 1) = [xl, xh]: over the corners inside the strip and the crossings of
+    its two boundaries by the edges. ``ex``, ``ey`` (2, 1, nv Mr): x and y of each
+    one's ``nv`` corners (row 0; a polygon with fewer repeats its last corner: a
+    zero-length edge adds no new candidate) and of the next corner counter-clockwise (row
+    1), so that an edge's two ends are whole (k, nv Mr) arrays."""
     d0 = ex - origin[:, 0:1]
     d1 = ey - origin[:, 1:2]
     vx = c[:, None] * d0 + s[:, None] * d1  # (2, k, 4 Mr)
@@ -75,8 +80,8 @@ def _rect_extent(ex: Array, ey: Array, origin: Array, c: Array, s: Array, ns: Ar
     k = x0.shape[0]
     lo = np.where(ok, y, _POS_INF)
     hi = np.where(ok, y, _NEG_INF)
-    lo = np.minimum(np.minimum(lo[0], lo[1]), lo[2]).reshape(k, -1, 4)
-    hi = np.maximum(np.maximum(hi[0], hi[1]), hi[2]).reshape(k, -1, 4)
+    lo = np.minimum(np.minimum(lo[0], lo[1]), lo[2]).reshape(k, -1, nv)
+    hi = np.maximum(np.maximum(hi[0], hi[1]), hi[2]).reshape(k, -1, nv)
     return lo.min(axis=2), hi.max(axis=2)
 
 
@@ -90,20 +95,26 @@ class ObstacleGeometry:
         self.n_circ, self.n_rect = circ.size, rect.size
         self.c_x, self.c_y = obs.center[circ, 0].copy(), obs.center[circ, 1].copy()
         self.c_r2 = obs.radius[circ] ** 2
-        v = obs.vertices()[rect]  # (Mr, 4, 2)
-        ends = np.stack([v, np.roll(v, -1, axis=1)])  # (2, Mr, 4, 2): corner, next corner
+        v = obs.vertices()[rect]  # (Mr, nv, 2): rects and polygons (nv = 4 for rects only)
+        self.nv = int(v.shape[1])
+        ends = np.stack([v, np.roll(v, -1, axis=1)])  # (2, Mr, nv, 2): corner, next corner
         self.r_x = ends[..., 0].reshape(2, 1, -1)
         self.r_y = ends[..., 1].reshape(2, 1, -1)
+        bounds = obs.bound_radius()
         # for the scalar path: per obstacle (column, centre x, y, bounding radius, then
-        # r^2 for a circle or the corners (x, y) with the first repeated for a rect)
+        # r^2 for a circle or the corners (x, y) with the first repeated for a polygon)
         self.items: list[tuple[int, float, float, float, float | list[tuple[float, float]]]] = []
         for j, m in enumerate(circ.tolist()):
             cx, cy = obs.center[m].tolist()
             self.items.append((m, cx, cy, float(obs.radius[m]), float(self.c_r2[j])))
         for j, m in enumerate(rect.tolist()):
             cx, cy = obs.center[m].tolist()
-            corners = [tuple(q) for q in v[j].tolist()]
-            bound = math.hypot(*obs.half[m].tolist())
+            if obs.kind[m] == RECT:
+                corners = [tuple(q) for q in v[j, :4].tolist()]
+                bound = math.hypot(*obs.half[m].tolist())
+            else:
+                corners = [tuple(q) for q in obs.outline(m).tolist()]
+                bound = float(bounds[m])
             self.items.append((m, cx, cy, bound, corners + corners[:1]))
 
 
@@ -152,7 +163,7 @@ class Avoidance:
             ylo, yhi = _circle_extent(g.c_x, g.c_y, g.c_r2, origin, c, s, ns, cs, self.xl, self.xh)
             y_abs = _nearest(ylo, yhi, self.sensed[:, g.circ])
         if g.n_rect:
-            ylo, yhi = _rect_extent(g.r_x, g.r_y, origin, c, s, ns, cs, self.xlh)
+            ylo, yhi = _rect_extent(g.r_x, g.r_y, origin, c, s, ns, cs, self.xlh, g.nv)
             y_r = _nearest(ylo, yhi, self.sensed[:, g.rect])
             y_abs = y_r if y_abs is None else np.minimum(y_abs, y_r)
         return y_abs
@@ -207,7 +218,8 @@ class Avoidance:
 def _rect_extent_scalar(corners: list[tuple[float, float]], ox: float, oy: float, c: float,
                         s: float, ns: float, cs: float, xl: float, xh: float
                         ) -> tuple[float, float]:
-    """One member and one rect of :func:`_rect_extent` (corners with the first repeated)."""
+    """One member and one rect or polygon of :func:`_rect_extent` (corners with the first
+    repeated)."""
     lo, hi = _INF, -_INF
     x0 = y0 = 0.0
     for j, (x, y) in enumerate(corners):
