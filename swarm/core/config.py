@@ -22,6 +22,14 @@ from typing import Any, get_type_hints
 from swarm.core.errors import ConfigError
 from swarm.core.faults_config import FaultsConfig, parse_faults
 from swarm.core.formation import Formation, load_formation, read_toml, require_localizable
+from swarm.core.obstacles import (
+    MAX_PATH_POINTS,
+    MAX_VERTICES,
+    counter_clockwise,
+    path_at,
+    path_problem,
+    polygon_problem,
+)
 
 
 def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
@@ -116,13 +124,22 @@ class VerdictConfig:
 
 @dataclass
 class ObstacleConfig:
-    """One obstacle: a circle or a rotated rectangle."""
+    """One obstacle: a circle, a rotated rectangle or a convex polygon, static or moving at
+    a constant velocity or along a piecewise-linear path (polygons and motion are beyond
+    the paper: its future work; docs/ALGORITHM.md §7)."""
 
-    shape: str = _f("circle", "circle | rect", choices=("circle", "rect"))
-    center: list[float] = _f([0.0, 0.0], "centre, m")
+    shape: str = _f("circle", "circle | rect | polygon", choices=("circle", "rect", "polygon"))
+    center: list[float] = _f([0.0, 0.0], "centre, m (a polygon's vertices are relative to it; "
+                             "with a path, the path's position at t = 0)")
     radius_m: float = _f(1.0, "circle radius, m", positive=True)
     size: list[float] = _f([1.0, 1.0], "rect width (along its x) and height, m")
-    angle_rad: float = _f(0.0, "rect rotation, rad")
+    angle_rad: float = _f(0.0, "rect or polygon rotation about the centre, rad")
+    vertices: list[Any] = _f([], "polygon corners [[x, y], ...] relative to the centre, m: convex, "
+                             f"3 to {MAX_VERTICES}, either orientation (kept counter-clockwise)")
+    velocity_mps: list[float] = _f([0.0, 0.0], "constant velocity [vx, vy] from the centre at t = 0, m/s")
+    path: list[Any] = _f([], "the centre's piecewise-linear motion [[t_s, x, y], ...], times "
+                         f"increasing, 2 to {MAX_PATH_POINTS} points; held before the first "
+                         "and after the last")
 
 
 @dataclass
@@ -283,8 +300,49 @@ def _validate(s: Scenario) -> None:
     if s.dt_s > s.duration_s:
         raise ConfigError(src, "dt_s", "must not exceed duration_s")
     for i, o in enumerate(s.obstacle):
-        if o.shape == "rect" and not (o.size[0] > 0 and o.size[1] > 0):
-            raise ConfigError(src, f"obstacle[{i}].size", "both sides must be > 0")
+        _validate_obstacle(src, f"obstacle[{i}]", o)
+
+
+def _points(src: str, key: str, v: Any, width: int, what: str) -> list[list[float]]:
+    """``v`` as a list of ``width``-number lists (finite), or a ConfigError naming ``key``."""
+    if not isinstance(v, list):
+        raise ConfigError(src, key, f"must be a list of {what}, got {v!r:.60}")
+    out = []
+    for j, p in enumerate(v):
+        if (not isinstance(p, list) or len(p) != width
+                or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in p)):
+            raise ConfigError(src, f"{key}[{j}]", f"must be {what[:-1]}, got {p!r:.60}")
+        if not all(math.isfinite(x) for x in p):
+            raise ConfigError(src, f"{key}[{j}]", f"must be finite, got {p!r:.60}")
+        out.append([float(x) for x in p])
+    return out
+
+
+def _validate_obstacle(src: str, key: str, o: ObstacleConfig) -> None:
+    """A rect's sides, a polygon's vertices (convex, simple), the motion (a velocity or a
+    path, not both); normalises the vertices counter-clockwise and a path's ``center``
+    to its position at t = 0."""
+    if o.shape == "rect" and not (o.size[0] > 0 and o.size[1] > 0):
+        raise ConfigError(src, f"{key}.size", "both sides must be > 0")
+    verts = _points(src, f"{key}.vertices", o.vertices, 2, "[x, y] points")
+    if o.shape == "polygon":
+        why = polygon_problem(verts)
+        if why is not None:
+            raise ConfigError(src, f"{key}.vertices", why)
+        verts = counter_clockwise(verts)
+    elif verts:
+        raise ConfigError(src, f"{key}.vertices", f"only for shape = \"polygon\" (this is a {o.shape})")
+    o.vertices = verts
+    path = _points(src, f"{key}.path", o.path, 3, "[t_s, x, y] points")
+    if path:
+        why = path_problem(path)
+        if why is not None:
+            raise ConfigError(src, f"{key}.path", why)
+        if o.velocity_mps != [0.0, 0.0]:
+            raise ConfigError(src, f"{key}.path", "give velocity_mps or path, not both")
+        x, y = path_at(path, 0.0)[:2]
+        o.center = [x, y]
+    o.path = path
 
 
 def scenario_from_dict(data: dict[str, Any], source: str = "<dict>", base_dir: str = ".") -> Scenario:
