@@ -125,8 +125,9 @@ class WorldNode:
         self.cmd_seq = np.full(n, -1, dtype=np.int64)
         self.pending: set[int] = set()  # lockstep: live agents whose command of tick k is missing
         self._stale_now: dict[int, tuple[int, bool]] = {}  # uav -> (seq, stale) of its state
+        # each obstacle with its motion: an agent evaluates it at t_k (docs/PROTOCOL.md)
         self._obs_dicts = [dict(d, id=int(i)) for i, d in
-                           zip(self.sim.obstacles.ids, self.sim.obstacles.to_dicts(), strict=True)]
+                           zip(self.sim.motion.ids, self.sim.motion.to_dicts(), strict=True)]
         self._last_obs: list[tuple[int, ...] | None] = [None] * n  # sensed set last sent
         self._obs_seq = [0] * n  # seq of the obstacles message in force, per UAV
         self._obs_t = [0.0] * n  # and its time, s
@@ -592,7 +593,7 @@ class WorldNode:
                                  "rejected_messages": led.pop("rejected_messages"),
                                  "runtime": {**runtime, **self.runtime_stats()}}
         extra.update(led)
-        return RunResult(s, f, rec, metrics, str(self.engine), self.sim.obstacles.to_dicts(), extra)
+        return RunResult(s, f, rec, metrics, str(self.engine), self.sim.motion.to_dicts(), extra)
 
     def runtime_stats(self) -> dict[str, Any]:
         """What the node knows of the runtime: ticks, resends, late ticks, and a summary of

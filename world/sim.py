@@ -2,7 +2,9 @@
 
 Tick semantics (both engines, and the lockstep runtime, reproduce them exactly):
 at tick k, t_k = k dt, the world holds every UAV's true state x_i(t_k) and
-the obstacles each UAV senses (surface within ``sensor_range_m``). A UAV acts
+the obstacles as they are at t_k (a moving one where its motion puts it then:
+:meth:`~swarm.core.obstacles.ObstacleMotion.at`) and those each UAV senses (surface
+within ``sensor_range_m``). A UAV acts
 on its own x_i(t_k), those obstacles, and the newest state message of each
 leader published at tick k-1 or earlier (one tick of transport: the message
 carries the leader's state at t_{k-1} and the A and mode it computed then).
@@ -21,7 +23,7 @@ from swarm.core import trajectory as traj
 from swarm.core.config import Scenario
 from swarm.core.formation import Formation
 from swarm.core.geometry import Array
-from swarm.core.obstacles import ObstacleSet
+from swarm.core.obstacles import ObstacleMotion
 from world.dynamics import heading_trig, integrate, saturate, saturation_bounds
 from world.recorder import Recorder, nominal_slots
 
@@ -55,7 +57,8 @@ class WorldSim:
         self.formation = f
         self.rng = np.random.default_rng(s.seed if seed is None else seed)
         self.p, self.psi = initial_state(s, f, self.rng)
-        self.obstacles = ObstacleSet.from_dicts([vars(o) for o in s.obstacle])
+        self.motion = ObstacleMotion.from_dicts([vars(o) for o in s.obstacle])
+        self.obstacles = self.motion.at(0.0)  # at t_k (the same object if none moves)
         self.k = 0
         self.dt = s.dt_s
         self.n_ticks = n_ticks(s)
@@ -103,3 +106,5 @@ class WorldSim:
         u = saturate(cmd, *self._lim, bounds=self._bounds)
         self.p, self.psi = integrate(self.p, self.psi, u, self.dt, heading_trig)
         self.k += 1
+        if self.motion.moving:
+            self.obstacles = self.motion.at(self.t)

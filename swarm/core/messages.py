@@ -54,8 +54,11 @@ class PoseMsg:
 class ObstaclesMsg:
     """Obstacles sensed by one UAV at a tick (key ``uav/<id>/obstacles``).
 
-    Each obstacle is ``{"id", "shape": "circle"|"rect", "center": [x, y] m,
-    "radius_m"}`` or ``{..., "size": [w, h] m, "angle_rad"}``.
+    Each obstacle is ``{"id", "shape": "circle"|"rect"|"polygon", "center": [x, y] m,
+    "radius_m"}``, ``{..., "size": [w, h] m, "angle_rad"}`` or ``{..., "vertices":
+    [[x, y], ...] m, "angle_rad"}``, with ``"velocity_mps": [vx, vy]`` or ``"path":
+    [[t_s, x, y], ...]`` if it moves: the receiver places it at t_k itself
+    (:meth:`swarm.core.obstacles.ObstacleMotion.at`).
     """
 
     uav: int

@@ -73,4 +73,4 @@ def run_inprocess(s: Scenario, *, record: bool = True,
     extra = {"verdict": verdict(Evidence(ledger.ids, sim.n_ticks, lost=list(ledger.lost_log),
                                          killed=set(ledger.killed)), s.verdict),
              **ledger.extra(s.dt_s, sim.n_ticks, faulted=fc is not None)}
-    return RunResult(s, f, rec, metrics, str(Engine.INPROC), sim.obstacles.to_dicts(), extra)
+    return RunResult(s, f, rec, metrics, str(Engine.INPROC), sim.motion.to_dicts(), extra)

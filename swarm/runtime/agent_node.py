@@ -34,7 +34,7 @@ from swarm.core.enums import Engine
 from swarm.core.errors import SwarmError
 from swarm.core.formation import Formation
 from swarm.core.messages import CommandReport, ObstaclesMsg, RunConfig, StateMsg, TickMsg, WorldPose
-from swarm.core.obstacles import ObstacleSet
+from swarm.core.obstacles import ObstacleMotion, ObstacleSet
 from swarm.wire import codec
 from swarm.wire.codec import resolve_config
 from world.sim import n_ticks
@@ -127,6 +127,7 @@ class AgentNode:
         # lockstep (and one more for a world repeating a tick), SEQ_WINDOW_S in realtime
         self.window = 2 if self.lockstep else max(2, math.ceil(SEQ_WINDOW_S / s.dt_s))
         self._obs_src: tuple[dict[str, Any], ...] | None = None
+        self._obs_motion = ObstacleMotion.from_dicts([])
         self._obs_set = ObstacleSet.empty()
         self._rng = random.Random(uav if rng_seed is None else rng_seed)
         self.latency_us: list[float] = []  # to the event loop
@@ -311,7 +312,10 @@ class AgentNode:
         obs = held.obstacles if held is not None else ()
         if obs != self._obs_src:
             self._obs_src = obs
-            self._obs_set = ObstacleSet.from_dicts(list(obs), [o["id"] for o in obs])
+            self._obs_motion = ObstacleMotion.from_dicts(list(obs), [o["id"] for o in obs])
+            self._obs_set = self._obs_motion.at(pose.t_s)
+        elif self._obs_motion.moving:  # where the world's obstacles are at the pose's t_k
+            self._obs_set = self._obs_motion.at(pose.t_s)
         b.on_obstacles(self._obs_set)
         out = b.step(now=now)
         self.steps += 1

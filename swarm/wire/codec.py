@@ -36,6 +36,7 @@ from swarm.core.messages import (
     TickMsg,
     WorldPose,
 )
+from swarm.core.obstacles import MAX_PATH_POINTS, MAX_VERTICES, path_problem, polygon_problem
 
 SCHEMA_VERSION = 2
 MAX_ITEMS = 4096  # longest list (obstacles, ids, samples) accepted
@@ -134,7 +135,21 @@ def _pair(kind: str, name: str, v: Any, positive: bool = False) -> list[float]:
 
 
 _OBST_KEYS = {"circle": ("id", "shape", "center", "radius_m"),
-              "rect": ("id", "shape", "center", "size", "angle_rad")}
+              "rect": ("id", "shape", "center", "size", "angle_rad"),
+              "polygon": ("id", "shape", "center", "vertices", "angle_rad")}
+_MOTION_KEYS = ("velocity_mps", "path")  # optional: a moving obstacle has one of them
+
+
+def _points(kind: str, name: str, v: Any, width: int, lo: int, hi: int) -> list[list[float]]:
+    """A list of ``lo`` to ``hi`` lists of ``width`` finite numbers."""
+    if type(v) is not list or not lo <= len(v) <= hi:
+        raise DecodeError(kind, name, f"must be an array of {lo} to {hi} points")
+    out = []
+    for j, p in enumerate(v):
+        if type(p) is not list or len(p) != width:
+            raise DecodeError(kind, f"{name}[{j}]", f"must be an array of {width} numbers")
+        out.append([_float(kind, f"{name}[{j}][{c}]", x) for c, x in enumerate(p)])
+    return out
 
 
 def _obstacles(kind: str, name: str, v: Any) -> tuple[dict[str, Any], ...]:
@@ -145,10 +160,10 @@ def _obstacles(kind: str, name: str, v: Any) -> tuple[dict[str, Any], ...]:
             raise DecodeError(kind, f, "must be a map")
         shape = o.get("shape")
         if shape not in _OBST_KEYS:
-            raise DecodeError(kind, f"{f}.shape", f"must be 'circle' or 'rect', got {shape!r:.40}")
+            raise DecodeError(kind, f"{f}.shape", f"must be 'circle', 'rect' or 'polygon', got {shape!r:.40}")
         keys = _OBST_KEYS[shape]
         for k in o:
-            if k not in keys:
+            if k not in keys and k not in _MOTION_KEYS:
                 raise DecodeError(kind, f"{f}.{k}", "unknown field")
         for k in keys:
             if k not in o:
@@ -160,9 +175,26 @@ def _obstacles(kind: str, name: str, v: Any) -> tuple[dict[str, Any], ...]:
             if not r > 0.0:
                 raise DecodeError(kind, f"{f}.radius_m", "must be > 0")
             d["radius_m"] = r
-        else:
+        elif shape == "rect":
             d["size"] = _pair(kind, f"{f}.size", o["size"], positive=True)
             d["angle_rad"] = _float(kind, f"{f}.angle_rad", o["angle_rad"])
+        else:
+            verts = _points(kind, f"{f}.vertices", o["vertices"], 2, 3, MAX_VERTICES)
+            why = polygon_problem(verts, name_cause=False)
+            if why is not None:
+                raise DecodeError(kind, f"{f}.vertices", why)
+            d["vertices"] = verts
+            d["angle_rad"] = _float(kind, f"{f}.angle_rad", o["angle_rad"])
+        if "velocity_mps" in o and "path" in o:
+            raise DecodeError(kind, f"{f}.path", "velocity_mps or path, not both")
+        if "velocity_mps" in o:
+            d["velocity_mps"] = _pair(kind, f"{f}.velocity_mps", o["velocity_mps"])
+        if "path" in o:
+            path = _points(kind, f"{f}.path", o["path"], 3, 2, MAX_PATH_POINTS)
+            why = path_problem(path)
+            if why is not None:
+                raise DecodeError(kind, f"{f}.path", why)
+            d["path"] = path
         out.append(d)
     return tuple(out)
 
@@ -206,9 +238,16 @@ def _enc_obstacle(o: dict[str, Any]) -> dict[str, Any]:
                          "center": [float(o["center"][0]), float(o["center"][1])]}
     if o["shape"] == "circle":
         d["radius_m"] = float(o["radius_m"])
-    else:
+    elif o["shape"] == "rect":
         d["size"] = [float(o["size"][0]), float(o["size"][1])]
         d["angle_rad"] = float(o.get("angle_rad", 0.0))
+    else:
+        d["vertices"] = [[float(x), float(y)] for x, y in o["vertices"]]
+        d["angle_rad"] = float(o.get("angle_rad", 0.0))
+    if "velocity_mps" in o:
+        d["velocity_mps"] = [float(o["velocity_mps"][0]), float(o["velocity_mps"][1])]
+    if "path" in o:
+        d["path"] = [[float(t), float(x), float(y)] for t, x, y in o["path"]]
     return d
 
 
