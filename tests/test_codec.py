@@ -37,8 +37,18 @@ rect = st.fixed_dictionaries({"id": ids, "shape": st.just("rect"),
                               "center": st.lists(finite, min_size=2, max_size=2),
                               "size": st.lists(positive, min_size=2, max_size=2),
                               "angle_rad": finite})
+TRIANGLE = [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]
+PENTAGON = [[3.0, 0.0], [0.9, 2.9], [-2.4, 1.8], [-2.4, -1.8], [0.9, -2.9]]
+polygon = st.fixed_dictionaries({"id": ids, "shape": st.just("polygon"),
+                                 "center": st.lists(finite, min_size=2, max_size=2),
+                                 "vertices": st.sampled_from([TRIANGLE, PENTAGON, PENTAGON[::-1]]),
+                                 "angle_rad": finite})
+motion = st.one_of(st.just({}),
+                   st.fixed_dictionaries({"velocity_mps": st.lists(finite, min_size=2, max_size=2)}),
+                   st.just({"path": [[0.0, 1.0, 2.0], [1.5, -3.0, 4.0], [7.0, 0.0, 0.0]]}))
+shapes = st.builds(lambda o, m: {**o, **m}, circle | rect | polygon, motion)
 obstacles = st.builds(ObstaclesMsg, uav=ids, seq=uint, t_s=finite,
-                      obstacles=st.lists(circle | rect, max_size=4).map(tuple))
+                      obstacles=st.lists(shapes, max_size=4).map(tuple))
 reports = st.builds(AgentReport, uav=ids, steps=uint, deadline_misses=uint, step_p99_ms=finite,
                     cpu_s=finite, rss_mb=finite, rejected=uint, loop_s=finite, loop_cpu_s=finite,
                     latency_us=st.lists(finite, max_size=10).map(tuple),
@@ -185,6 +195,28 @@ def test_wrong_version_rejected(v: object) -> None:
     ({"id": 0, "shape": "rect", "center": [0.0, 0.0], "size": [1.0, 0.0], "angle_rad": 0.0},
      "obstacles[0].size"),
     ({"id": 0, "shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0, "z": 1}, "obstacles[0].z"),
+    ({"id": 0, "shape": "polygon", "center": [0.0, 0.0], "angle_rad": 0.0,
+      "vertices": [[0.0, 0.0], [4.0, 0.0], [2.0, 1.0], [4.0, 4.0], [0.0, 4.0]]}, "obstacles[0].vertices"),
+    ({"id": 0, "shape": "polygon", "center": [0.0, 0.0], "angle_rad": 0.0,
+      "vertices": [[0.0, 0.0], [4.0, 0.0], [0.0, 4.0], [4.0, 4.0]]}, "obstacles[0].vertices"),
+    ({"id": 0, "shape": "polygon", "center": [0.0, 0.0], "angle_rad": 0.0,
+      "vertices": [[0.0, 0.0], [4.0, 0.0]]}, "obstacles[0].vertices"),
+    ({"id": 0, "shape": "polygon", "center": [0.0, 0.0], "angle_rad": 0.0,
+      "vertices": [[math.cos(a), math.sin(a)] for a in range(65)]}, "obstacles[0].vertices"),
+    ({"id": 0, "shape": "polygon", "center": [0.0, 0.0], "angle_rad": 0.0,
+      "vertices": [[0.0, 0.0], [4.0, 0.0], [0.0, math.inf]]}, "obstacles[0].vertices[2][1]"),
+    ({"id": 0, "shape": "polygon", "center": [0.0, 0.0], "angle_rad": 0.0, "size": [1.0, 1.0],
+      "vertices": [[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]]}, "obstacles[0].size"),
+    ({"id": 0, "shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0,
+      "path": [[0.0, 1.0, 1.0], [0.0, 2.0, 2.0]]}, "obstacles[0].path"),
+    ({"id": 0, "shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0,
+      "path": [[0.0, 1.0], [1.0, 2.0, 2.0]]}, "obstacles[0].path[0]"),
+    ({"id": 0, "shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0,
+      "path": [[0.0, 1.0, 1.0]] * 1025}, "obstacles[0].path"),
+    ({"id": 0, "shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0, "velocity_mps": [1.0, 0.0],
+      "path": [[0.0, 1.0, 1.0], [1.0, 2.0, 2.0]]}, "obstacles[0].path"),
+    ({"id": 0, "shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0,
+      "velocity_mps": [1.0, math.nan]}, "obstacles[0].velocity_mps[1]"),
 ])
 def test_bad_obstacle_rejected(obstacle: dict[str, object], field: str) -> None:
     d = {"v": codec.SCHEMA_VERSION, "kind": "obstacles", "uav": 3, "seq": 0, "t_s": 0.0,

@@ -33,11 +33,20 @@ ids = st.one_of(st.sampled_from(IDS), uints)
 modes = st.sampled_from([int(m) for m in Mode])
 pair = st.lists(floats, min_size=2, max_size=2)
 pos_pair = st.lists(st.floats(1e-300, MAX_ABS), min_size=2, max_size=2)
+PENTAGON = [[3.0, 0.0], [0.9, 2.9], [-2.4, 1.8], [-2.4, -1.8], [0.9, -2.9]]
 obstacle = st.one_of(
     st.fixed_dictionaries({"id": uints, "shape": st.just("circle"), "center": pair,
                            "radius_m": st.floats(1e-300, MAX_ABS)}),
     st.fixed_dictionaries({"id": uints, "shape": st.just("rect"), "center": pair, "size": pos_pair,
-                           "angle_rad": floats}))
+                           "angle_rad": floats}),
+    st.fixed_dictionaries({"id": uints, "shape": st.just("polygon"), "center": pair,
+                           "vertices": st.floats(1e-3, 1e6).map(lambda k: [[k * x, k * y] for x, y in PENTAGON]),
+                           "angle_rad": floats, "velocity_mps": pair}),
+    st.fixed_dictionaries({"id": uints, "shape": st.just("circle"), "center": pair,
+                           "radius_m": st.floats(1e-300, MAX_ABS),
+                           "path": st.lists(st.tuples(st.floats(0.0, MAX_ABS), floats, floats), min_size=2,
+                                            max_size=4, unique_by=lambda p: p[0]).map(
+                               lambda p: [list(q) for q in sorted(p)])}))
 
 
 def fields(kind: str, uav: Any = None) -> st.SearchStrategy[dict[str, Any]]:

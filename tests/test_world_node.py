@@ -165,6 +165,20 @@ def test_in_memory_lockstep_equals_inprocess(name: str, seed: int) -> None:
     assert w.resends == 0 and not w.ledger.lost
 
 
+def test_in_memory_lockstep_with_a_moving_polygon_equals_inprocess() -> None:
+    """crossing: the world sends each obstacle with its motion once per sensed set, every
+    agent places it at t_k itself: the same run as in-process, bit for bit, while the
+    pentagon crosses the followers (3 and 5 avoid from about 31 s)."""
+    s = load_scenario("crossing", ["duration_s=40.0"])
+    bus = FakeBus(s, 2)
+    w = bus.fly()
+    ref = same_as_inprocess(s, w)
+    assert (ref.mode == 2).any()  # someone avoids the moving obstacle
+    sent = [m for m in bus.sent if isinstance(m, ObstaclesMsg) and m.obstacles]
+    assert sent and all(o["velocity_mps"] == [0.0, 1.5] for m in sent for o in m.obstacles)
+    assert len(sent) == bus.f.n  # once per UAV when it starts sensing it, not every tick
+
+
 FAULTS = ("faults.delay_ms=60", "faults.jitter_ms=30", "faults.loss=0.1",
           "faults.duplicate=0.1", "faults.reorder=0.1", "faults.corrupt=0.15",
           "faults.noise_pos_m=0.05", "faults.compensation=true")
