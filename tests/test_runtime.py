@@ -85,12 +85,15 @@ def find_agent(launcher: subprocess.Popen[str], uav: int, timeout_s: float = 60.
 # v-straight: 3 avoids from 15.0 s, 5 maintains from 15.1 s and avoids from 20.1 s;
 # hex-straight: 3 and 5 avoid from 7.5 / 12.5 s, 6 and 7 maintain from 7.5 / 12.6 s;
 # v-circle: 4's first avoidance 29.6-40.7 s; hex-circle: 2 and 4 avoid from 15.8 s,
-# 6 and 7 maintain from 15.9 s (their first events end by 28.6 s).
+# 6 and 7 maintain from 15.9 s (their first events end by 28.6 s); crossing (a pentagon
+# moving across the path at 1.5 m/s): 3 avoids from 27.8 s, 5 from 32.8 s, 2 from 35.6 s,
+# 4 from 37.8 s (the agents place the moving obstacle at t_k themselves).
 LOCKSTEP_CASES = {
     "v-straight": ("duration_s=24", {3, 5}),
     "hex-straight": ("duration_s=20", {3, 5}),
     "v-circle": ("duration_s=42", {4}),
     "hex-circle": ("duration_s=30", {2, 4}),
+    "crossing": ("duration_s=40", {2, 3, 4, 5}),
 }
 
 

@@ -168,7 +168,7 @@ def test_in_memory_lockstep_equals_inprocess(name: str, seed: int) -> None:
 def test_in_memory_lockstep_with_a_moving_polygon_equals_inprocess() -> None:
     """crossing: the world sends each obstacle with its motion once per sensed set, every
     agent places it at t_k itself: the same run as in-process, bit for bit, while the
-    pentagon crosses the followers (3 and 5 avoid from about 31 s)."""
+    pentagon crosses the followers (3 avoids from 27.8 s, 5 from 32.8 s)."""
     s = load_scenario("crossing", ["duration_s=40.0"])
     bus = FakeBus(s, 2)
     w = bus.fly()
