@@ -343,3 +343,31 @@ def test_layer_plot_of_a_sweep_with_four_varied_keys_holds_the_rest_at_baseline(
     fig = ep.layer_figure(rows, grid)
     assert "held at baseline: faults.loss_model=bernoulli" in fig._suptitle.get_text()
     plt.close(fig)
+
+
+def test_moving_obstacle_is_drawn_where_it_is_at_each_snapshot(tmp_path: Path) -> None:
+    from swarm.core.obstacles import ObstacleMotion
+
+    r = run_inprocess(load_scenario("crossing", ["duration_s=40.0"]))
+    fig = plots.trajectory_figure(r)
+    ax = fig.axes[0]
+    outlines = [p for p in ax.patches if p.get_gid() == plots.MOVING_GID]
+    labels = [a.get_text() for a in ax.texts if a.get_text().startswith("obstacle, t=")]
+    assert len(outlines) == len(labels) >= 5
+    motion = ObstacleMotion.from_dicts(r.obstacles)
+    for patch, label in zip(outlines, labels, strict=True):
+        t = float(label.split("t=")[1].split()[0])
+        want = motion.at(t).outline(0)
+        got = patch.get_xy()[: len(want)]
+        np.testing.assert_allclose(got, want, atol=1.5 * 0.05 + 1e-9)  # the label rounds t to 0.1 s
+    assert any(ln.get_gid() == plots.TRACK_GID for ln in ax.lines)
+    assert [ln.get_gid() for ln in ax.patches if ln.get_gid() == plots.MARGIN_GID] == []  # static only
+    plt.close(fig)
+    png = tmp_path / "c.png"
+    plots.plot_clearance(r, png)
+    assert mpimg.imread(png).shape[0] > 300
+    cf = plots.clearance_figure(r)
+    cax = cf.axes[0]
+    assert cax.get_ylabel() == "clearance to the nearest obstacle [m]" and cax.get_xlabel() == "t [s]"
+    assert cax.get_ylim()[0] < 0.0 < 3.0 < cax.get_ylim()[1]
+    plt.close(cf)

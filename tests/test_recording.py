@@ -259,3 +259,20 @@ def test_virtual_leaders_place_the_target(result: RunResult) -> None:
         tgt = q[:, m] + f.dy[i] * np.stack([-np.sin(ps), np.cos(ps)], 1)
         err = np.hypot(*(tgt[ok] - rec.target[ok, i]).T)
         assert err.max() < 0.1, f.ids[i]
+
+
+def test_a_moving_obstacle_is_logged_where_it_is(tmp_path: Path) -> None:
+    """crossing: the pentagon's outline at 10 Hz of sim time, moving at 1.5 m/s along +y,
+    and its centre's track (static)."""
+    r = run_inprocess(load_scenario("crossing", overrides=["duration_s=6.0"]))
+    path = write_recording(tmp_path / RECORDING_NAME, r, recording_id="mov")
+    t, strips = column(path, "/world/obstacles/0", "LineStrips2D:strips")
+    assert len(t) == 60 and t[1] - t[0] == pytest.approx(0.1)
+    (d,) = r.obstacles
+    for tk, s in zip(t, strips, strict=True):
+        ring = np.array(s[0])
+        assert len(ring) == 6 and np.allclose(ring[0], ring[-1])  # a closed pentagon
+        want = np.array(d["vertices"]) + [d["center"][0], d["center"][1] + 1.5 * tk]
+        np.testing.assert_allclose(ring[:-1], want, atol=1e-4)  # float32 on the wire
+    ch = chunks(path)
+    assert all(c.is_static for c in ch["/world/obstacles/0/track"])

@@ -80,7 +80,7 @@ class MonitorCore:
         self.leaders: dict[int, tuple[int, ...]] = {uid: () for uid in self.ids}
         for lead, fol in f.links:
             self.leaders[f.ids[fol]] = tuple(sorted((*self.leaders[f.ids[fol]], f.ids[lead])))
-        self.live = LiveLogger(rec, f, setup.obstacles, static=static)
+        self.live = LiveLogger(rec, f, setup.obstacles, static=static, until_s=setup.scenario.duration_s)
         self.received = dict.fromkeys(RECEIVE_KINDS, 0)
         self.rejected = dict.fromkeys(REJECT_KINDS, 0)
         self.lost: dict[int, float] = {}

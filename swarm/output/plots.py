@@ -1,6 +1,8 @@
 """Figures of a run, like the paper's Figs 13a/13e: paths past the obstacles with the
 formation at a few instants, and formation deviation per UAV over time with the
-avoidance and maintenance intervals shaded.
+avoidance and maintenance intervals shaded; and each UAV's clearance to the nearest
+obstacle over time. A moving obstacle is drawn where it is at each snapshot instant,
+with its centre's track.
 
 Colours: the mode colours (:data:`MODE_COLOURS`) are used for the UAV markers and
 the shading only; paths take :data:`PATH_COLOURS`, none of which is near a mode
@@ -32,7 +34,7 @@ from matplotlib.text import Annotation, Text  # noqa: E402
 from matplotlib.transforms import Bbox, offset_copy  # noqa: E402
 
 from swarm.core.enums import Mode  # noqa: E402
-from swarm.core.obstacles import ObstacleSet  # noqa: E402
+from swarm.core.obstacles import ObstacleMotion, ObstacleSet  # noqa: E402
 from world.result import RunResult  # noqa: E402
 
 MODE_COLOURS = {
@@ -59,6 +61,9 @@ ARROW_M = 5.0  # drawn length of a heading arrow, m
 LABEL_FONTSIZE = 8
 CLIP_GID = "clipped-peak"  # gid of the markers and notes of clipped curves
 MARGIN_GID = "d-safe-margin"  # gid of the d_safe outlines round the obstacles
+MOVING_GID = "moving-obstacle"  # gid of the outlines of a moving obstacle at the snapshots
+TRACK_GID = "obstacle-track"  # gid of a moving obstacle's centre track
+MOVING_ALPHA = 0.55
 
 
 def path_style(i: int) -> tuple[str, str]:
@@ -149,7 +154,6 @@ def offset_polygon(verts: np.ndarray, d: float, n_arc: int = 8) -> np.ndarray:
 
 def _obstacle_outlines(obs: ObstacleSet, d_safe: float) -> list[tuple[np.ndarray, np.ndarray]]:
     """(outline, d_safe margin outline) of every obstacle, as closed point lists."""
-    verts = obs.vertices()
     out = []
     for m in range(obs.m):
         if obs.kind[m] == 0:
@@ -157,8 +161,24 @@ def _obstacle_outlines(obs: ObstacleSet, d_safe: float) -> list[tuple[np.ndarray
             ring = np.stack([np.cos(a), np.sin(a)], -1)
             out.append((obs.center[m] + obs.radius[m] * ring, obs.center[m] + (obs.radius[m] + d_safe) * ring))
         else:
-            out.append((verts[m], offset_polygon(verts[m], d_safe)))
+            v = obs.outline(m)
+            out.append((v, offset_polygon(v, d_safe)))
     return out
+
+
+def _moving_mask(motion: ObstacleMotion) -> np.ndarray:
+    """(M,) which obstacles move."""
+    return np.array([p is not None or bool(np.any(motion.velocity[m] != 0.0))
+                     for m, p in enumerate(motion.paths)], dtype=bool)
+
+
+def obstacle_tracks(motion: ObstacleMotion, t: np.ndarray) -> dict[int, np.ndarray]:
+    """The centre (K, 2) of every moving obstacle at the times ``t``, by obstacle index."""
+    moving = np.flatnonzero(_moving_mask(motion)).tolist()
+    if not moving or not len(t):
+        return {}
+    centres = np.stack([motion.at(float(tk)).center for tk in t])  # (K, M, 2)
+    return {m: centres[:, m] for m in moving}
 
 
 def _label_offsets() -> list[tuple[float, float, float]]:
@@ -258,14 +278,28 @@ def trajectory_figure(r: RunResult, count: int = 5) -> Figure:
     rec, f = r.recorder, r.formation
     root = f.root
     d_safe = float(r.scenario.avoidance.d_safe_m)
-    obs = ObstacleSet.from_dicts(r.obstacles)
+    motion = ObstacleMotion.from_dicts(r.obstacles)
+    obs = motion.at(0.0)
+    moving = _moving_mask(motion)
     outlines = _obstacle_outlines(obs, d_safe)
     leader_xy = np.stack([rec.x[:, root], rec.y[:, root]], -1)
     ticks = snapshot_ticks(leader_xy, rec.mode, count=count)
+    if moving.any() and np.isfinite(rec.clearance).any():  # and the closest approach to it
+        ticks = sorted(set(ticks) | {int(np.nanargmin(np.where(np.isfinite(rec.clearance), rec.clearance,
+                                                                np.nan).min(axis=1)))})
+    # a moving obstacle: where it is at each snapshot, and its centre's track over the run
+    stride = max(1, rec.n_ticks // 400)
+    tracks = obstacle_tracks(motion, rec.t[::stride]) if moving.any() else {}
+    at_snap = [(k, motion.at(float(rec.t[k]))) for k in ticks] if moving.any() else []
+    snap_outlines = [(k, m, _obstacle_outlines(o, d_safe)[m][0]) for k, o in at_snap
+                     for m in np.flatnonzero(moving).tolist()]
     tips = [np.stack([rec.x[k] + ARROW_M * np.cos(rec.psi[k]), rec.y[k] + ARROW_M * np.sin(rec.psi[k])], -1)
             for k in ticks]
-    allx = np.concatenate([rec.x.ravel(), *(t[:, 0] for t in tips), *(o[1][:, 0] for o in outlines)])
-    ally = np.concatenate([rec.y.ravel(), *(t[:, 1] for t in tips), *(o[1][:, 1] for o in outlines)])
+    static = [o for m, o in enumerate(outlines) if not moving[m]]
+    allx = np.concatenate([rec.x.ravel(), *(t[:, 0] for t in tips), *(o[1][:, 0] for o in static),
+                           *(o[:, 0] for _, _, o in snap_outlines), *(c[:, 0] for c in tracks.values())])
+    ally = np.concatenate([rec.y.ravel(), *(t[:, 1] for t in tips), *(o[1][:, 1] for o in static),
+                           *(o[:, 1] for _, _, o in snap_outlines), *(c[:, 1] for c in tracks.values())])
     span = max(float(np.ptp(allx)), float(np.ptp(ally)), 1.0)
     pad = 0.03 * span + 1.0
     xlim = (float(allx.min()) - pad, float(allx.max()) + pad)
@@ -275,14 +309,29 @@ def trajectory_figure(r: RunResult, count: int = 5) -> Figure:
 
     handles: list[Artist] = []
     for m, (outline, margin) in enumerate(outlines):
+        if moving[m]:
+            continue
         if obs.kind[m] == 0:
             ax.add_patch(Circle(obs.center[m], obs.radius[m], fc=OBSTACLE_FC, ec="k", lw=0.8, zorder=1))
         else:
             ax.add_patch(Polygon(outline, closed=True, fc=OBSTACLE_FC, ec="k", lw=0.8, zorder=1))
         ax.add_patch(Polygon(margin, closed=True, fill=False, ec="k", ls=":", lw=0.8, zorder=1, gid=MARGIN_GID))
-    if obs.m:
+    if (~moving).any():
         handles.append(Patch(fc=OBSTACLE_FC, ec="k", lw=0.8, label="obstacle"))
         handles.append(Line2D([], [], color="k", ls=":", lw=0.8, label=f"d_safe margin ({d_safe:g} m)"))
+    for c in tracks.values():
+        ax.plot(c[:, 0], c[:, 1], color="0.35", lw=0.9, ls=(0, (6, 3)), zorder=1, gid=TRACK_GID)
+        j = len(c) // 2
+        if len(c) > 1 and np.any(c[-1] != c[0]):
+            ax.annotate("", c[min(j + 1, len(c) - 1)], xytext=c[j], zorder=1, gid=TRACK_GID,
+                        arrowprops={"arrowstyle": "-|>", "color": "0.35", "lw": 0.9})
+    for _, _, o in snap_outlines:
+        ax.add_patch(Polygon(o, closed=True, fc=OBSTACLE_FC, ec="0.25", lw=0.8, alpha=MOVING_ALPHA,
+                             zorder=1.5, gid=MOVING_GID))
+    if tracks:
+        handles.append(Patch(fc=OBSTACLE_FC, ec="0.25", lw=0.8, alpha=MOVING_ALPHA,
+                             label="moving obstacle at the snapshot instants"))
+        handles.append(Line2D([], [], color="0.35", lw=0.9, ls=(0, (6, 3)), label="its centre's track"))
     for i, uid in enumerate(f.ids):
         c, ls = path_style(i)
         lead = i == root  # wider, under the others: followers behind it on its line stay visible
@@ -326,7 +375,6 @@ def trajectory_figure(r: RunResult, count: int = 5) -> Figure:
     ax.grid(True, lw=0.3)
     # labels: off the UAVs, slots and arrows (weight 20 each), and if that is free, the paths
     # (weight 0.1 per sample, ~5 per metre of path)
-    stride = max(1, rec.n_ticks // 400)
     avoid = [np.stack([rec.x[::stride].ravel(), rec.y[::stride].ravel()], -1)]
     weights = [np.full(len(avoid[0]), 0.1)]
     for k, tip in zip(ticks, tips, strict=True):
@@ -334,8 +382,15 @@ def trajectory_figure(r: RunResult, count: int = 5) -> Figure:
         for q in (p, tip, 0.5 * (p + tip), rec.slot[k]):
             avoid.append(q)
             weights.append(np.full(len(q), 20.0))
-    place_labels(ax, [(float(rec.x[k, root]), float(rec.y[k, root])) for k in ticks],
-                 [f"t={rec.t[k]:.1f} s" for k in ticks], np.concatenate(avoid), np.concatenate(weights))
+    for _, _, o in snap_outlines:  # and off the moving obstacle's outlines
+        avoid.append(o)
+        weights.append(np.full(len(o), 20.0))
+    anchors = [(float(rec.x[k, root]), float(rec.y[k, root])) for k in ticks]
+    texts = [f"t={rec.t[k]:.1f} s" for k in ticks]
+    for k, _, o in snap_outlines:  # each outline says its instant
+        anchors.append((float(o[:, 0].mean()), float(o[:, 1].max())))
+        texts.append(f"obstacle, t={rec.t[k]:.1f} s")
+    place_labels(ax, anchors, texts, np.concatenate(avoid), np.concatenate(weights))
     _outside_legend(ax, handles, wide)
     return fig
 
@@ -470,6 +525,65 @@ def errors_figure(r: RunResult) -> Figure:
 def plot_errors(r: RunResult, path: Path) -> Figure:
     """Write the errors figure to ``path``; returns the (closed) figure."""
     fig = errors_figure(r)
+    fig.savefig(path)
+    plt.close(fig)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------
+# clearance
+
+
+def clearance_figure(r: RunResult) -> Figure:
+    """Each UAV's signed clearance to the nearest obstacle over time (recorded at each
+    tick, to the obstacles where they are then), with ``d_safe`` and the contact distance
+    (the UAV radius); the axis is cut at a few times ``d_safe`` (not saved)."""
+    rec, f = r.recorder, r.formation
+    d_safe = float(r.scenario.avoidance.d_safe_m)
+    radius = float(r.scenario.uav_radius_m)
+    fig, ax = plt.subplots(figsize=(10, 4.2), dpi=110, layout="constrained")
+    t = rec.t
+    cl = np.where(np.isfinite(rec.clearance), rec.clearance, np.nan)
+    handles: list[Artist] = []
+    for i, uid in enumerate(f.ids):
+        c, ls = path_style(i)
+        k = int(np.nanargmin(cl[:, i])) if np.isfinite(cl[:, i]).any() else None
+        label = f"UAV {uid}" + (" (leader)" if i == f.root else "")
+        if k is not None:
+            label += f": min {cl[k, i]:.2f} m at {t[k]:.1f} s"
+        (line,) = ax.plot(t, cl[:, i], color=c, ls=ls, lw=1.6 if i == f.root else 1.1, label=label)
+        handles.append(line)
+        if k is not None:
+            ax.plot([t[k]], [cl[k, i]], ls="none", marker="o", ms=4, mfc=c, mec="k", mew=0.5)
+    ax.axhline(d_safe, color="k", ls=":", lw=0.9)
+    ax.axhline(radius, color=MODE_COLOURS[int(Mode.AVOIDANCE)], ls="--", lw=0.9)
+    ax.axhline(0.0, color="k", lw=0.6)
+    handles.append(Line2D([], [], color="k", ls=":", lw=0.9, label=f"d_safe = {d_safe:g} m (Eq 18)"))
+    handles.append(Line2D([], [], color=MODE_COLOURS[int(Mode.AVOIDANCE)], ls="--", lw=0.9,
+                          label=f"contact: clearance < UAV radius {radius:g} m"))
+    lo = float(np.nanmin(cl)) if np.isfinite(cl).any() else 0.0
+    top = max(4.0 * d_safe, 2.0)
+    ax.set_ylim(min(-0.5, lo - 0.5), top)
+    near = np.flatnonzero((cl < top).any(axis=1))  # the part of the run near an obstacle
+    if near.size:
+        ax.set_xlim(max(float(t[0]), float(t[near[0]]) - 5.0), min(float(t[-1]), float(t[near[-1]]) + 5.0))
+    elif t.size:
+        ax.set_xlim(float(t[0]), float(t[-1]))
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("clearance to the nearest obstacle [m]")
+    ax.grid(True, lw=0.3)
+    m = r.metrics
+    ax.set_title(f"{r.scenario.name} ({f.name}, {r.engine}, seed {r.scenario.seed}): clearance per UAV "
+                 f"(axes cut at {top:g} m, and round the time spent below it); obstacle contacts "
+                 f"{m.get('obstacle_collisions')}",
+                 fontsize=9)
+    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=7, frameon=False)
+    return fig
+
+
+def plot_clearance(r: RunResult, path: Path) -> Figure:
+    """Write the clearance figure to ``path``; returns the (closed) figure."""
+    fig = clearance_figure(r)
     fig.savefig(path)
     plt.close(fig)
     return fig

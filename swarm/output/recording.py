@@ -27,6 +27,7 @@ from swarm.output.rerun_log import (
     LINK_RGBA,
     LINKS,
     MODE_EVENTS,
+    OBSTACLE_HZ,
     SLOTS,
     TARGETS,
     TIMELINE,
@@ -35,10 +36,12 @@ from swarm.output.rerun_log import (
     blueprint,
     heading_path,
     link_class,
+    log_moving_obstacles,
     log_static,
     map_bounds,
     metric_path,
     mode_switch_text,
+    obstacle_motion,
     obstacle_set,
     trail_path,
     uav_path,
@@ -102,12 +105,15 @@ def write_recording(path: Path, r: RunResult, *, recording_id: str | None = None
 def log_run(rec: rr.RecordingStream, r: RunResult, *, style: Style = DEFAULT_STYLE) -> None:
     """Log a whole run into ``rec`` (any sink: a file, a viewer, a gRPC server)."""
     f = r.formation
-    log_static(rec, f, r.obstacles, style)
     data = r.recorder
     K = data.n_ticks
+    log_static(rec, f, r.obstacles, style, float(data.t[-1]) if K else 0.0)
     if K == 0:
         return
     t = data.t
+    # a moving obstacle's outline at OBSTACLE_HZ (where it is at those ticks)
+    log_moving_obstacles(rec, obstacle_motion(r.obstacles),
+                         t[::max(1, round(1.0 / (OBSTACLE_HZ * data.dt_s)))])
     every = rr.TimeColumn(TIMELINE, duration=t)
     lost = {int(d["uav"]): float(d["t_s"]) for d in r.extra.get("lost", [])}
     dev, trk = data.deviation, data.tracking_error

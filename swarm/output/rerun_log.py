@@ -30,7 +30,7 @@ from swarm.core.enums import Mode
 from swarm.core.formation import Formation
 from swarm.core.geometry import Array
 from swarm.core.messages import StateMsg
-from swarm.core.obstacles import ObstacleSet
+from swarm.core.obstacles import ObstacleMotion, ObstacleSet
 from world.recorder import nominal_slots
 
 APP_ID = "bearing-swarm"
@@ -74,6 +74,14 @@ def trail_path(uav_id: int) -> str:
 
 def obstacle_path(m: int) -> str:
     return f"{OBSTACLES}/{m}"
+
+
+def obstacle_track_path(m: int) -> str:
+    """A moving obstacle's centre track (static)."""
+    return f"{OBSTACLES}/{m}/track"
+
+
+OBSTACLE_HZ = 10.0  # a moving obstacle's outline is logged at most this often (sim time)
 
 
 def metric_path(name: str, uav_id: int) -> str:
@@ -221,9 +229,42 @@ def virtual_leaders(f: Formation, layout: VirtualLeaderLayout, x: Array, y: Arra
 
 
 def obstacle_set(obstacles: ObstacleSet | Sequence[dict[str, Any]]) -> ObstacleSet:
+    """The obstacles at t = 0 (as given, if already a set)."""
     if isinstance(obstacles, ObstacleSet):
         return obstacles
     return ObstacleSet.from_dicts(list(obstacles))
+
+
+def obstacle_motion(obstacles: ObstacleSet | Sequence[dict[str, Any]]) -> ObstacleMotion:
+    """How the obstacles move (a set given as such is static)."""
+    if isinstance(obstacles, ObstacleSet):
+        return ObstacleMotion.from_dicts(obstacles.to_dicts(), obstacles.ids.tolist())
+    return ObstacleMotion.from_dicts(list(obstacles))
+
+
+def moving_obstacles(motion: ObstacleMotion) -> list[int]:
+    """Indices of the obstacles that move."""
+    return [m for m, p in enumerate(motion.paths) if p is not None or bool(np.any(motion.velocity[m] != 0.0))]
+
+
+def obstacle_ring(obs: ObstacleSet, m: int) -> Array:
+    """Closed outline (P, 2) of obstacle ``m``: a circle as 72 segments, else its corners."""
+    if obs.kind[m] == 0:
+        return circle_strip(float(obs.center[m, 0]), float(obs.center[m, 1]), float(obs.radius[m]))
+    v = obs.outline(m)
+    return np.vstack([v, v[:1]])
+
+
+def log_moving_obstacles(rec: rr.RecordingStream, motion: ObstacleMotion, t: Array) -> None:
+    """Each moving obstacle's outline at the times ``t`` (s), as columns."""
+    moving = moving_obstacles(motion)
+    if not moving or not len(t):
+        return
+    sets = [motion.at(float(tk)) for tk in t]
+    at = [rr.TimeColumn(TIMELINE, duration=np.asarray(t, dtype=float))]
+    for m in moving:
+        rec.send_columns(obstacle_path(m), at, rr.LineStrips2D.columns(
+            strips=[obstacle_ring(o, m) for o in sets]))
 
 
 def circle_strip(cx: float, cy: float, r: float, segments: int = 72) -> Array:
@@ -250,7 +291,7 @@ def map_bounds(xs: Array, ys: Array, obstacles: ObstacleSet,
     pts_x = [xs[np.isfinite(xs)]]
     pts_y = [ys[np.isfinite(ys)]]
     if obstacles.m:
-        ext = np.maximum(obstacles.radius, np.hypot(obstacles.half[:, 0], obstacles.half[:, 1]))
+        ext = obstacles.bound_radius()
         pts_x += [obstacles.center[:, 0] - ext, obstacles.center[:, 0] + ext]
         pts_y += [obstacles.center[:, 1] - ext, obstacles.center[:, 1] + ext]
     allx, ally = np.concatenate(pts_x), np.concatenate(pts_y)
@@ -261,35 +302,51 @@ def map_bounds(xs: Array, ys: Array, obstacles: ObstacleSet,
     return rrb.VisualBounds2D(x_range=[x0, x1], y_range=[-ymax, ymax])
 
 
+def _track_times(motion: ObstacleMotion, m: int, until_s: float) -> list[float]:
+    """Times at which to sample obstacle ``m``'s centre for its track up to ``until_s``: a
+    path's points, or the two ends of a constant velocity."""
+    p = motion.paths[m]
+    if p is not None:
+        return [0.0] + [q[0] for q in p if q[0] < until_s] + [until_s]
+    return [0.0, until_s]
+
+
 # ---------------------------------------------------------------- static scene
 def log_static(rec: rr.RecordingStream, f: Formation,
                obstacles: ObstacleSet | Sequence[dict[str, Any]],
-               style: Style = DEFAULT_STYLE) -> None:
-    """The time-less part of the scene: display transform, obstacles, styles, series names."""
+               style: Style = DEFAULT_STYLE, until_s: float = 60.0) -> None:
+    """The time-less part of the scene: display transform, obstacles (a moving one: its
+    centre's track up to ``until_s``, s, its styles; its outline is logged over time),
+    styles, series names."""
     if style.y_up:
         # a proper rotation (not a mirror), so nothing is seen from behind
         flip = rr.Transform3D(rotation=rr.RotationAxisAngle(axis=[1.0, 0.0, 0.0], degrees=180.0))
         for g in WORLD_GROUPS:
             rec.log(g, flip, static=True)
-    obs = obstacle_set(obstacles)
-    verts = obs.vertices()
+    motion = obstacle_motion(obstacles)
+    obs = motion.at(0.0)
+    moving = set(moving_obstacles(motion))
     for m in range(obs.m):
         label = f"obstacle {int(obs.ids[m])}"
         cx, cy = float(obs.center[m, 0]), float(obs.center[m, 1])
-        if obs.kind[m] == 0:
-            arch: Any = rr.LineStrips2D([circle_strip(cx, cy, float(obs.radius[m]))],
-                                        colors=OBSTACLE_RGBA, radii=0.15, labels=label,
-                                        draw_order=5.0)
+        if m in moving:  # its outline over time is logged by the run's logger
+            arch: Any = rr.LineStrips2D.from_fields(colors=OBSTACLE_RGBA, radii=0.15, labels=label,
+                                                   draw_order=5.0)
+            track = np.array([motion.at(tk).center[m] for tk in _track_times(motion, m, until_s)])
+            rec.log(obstacle_track_path(m), rr.LineStrips2D(
+                [track], colors=with_alpha(OBSTACLE_RGBA, 110), radii=0.06, draw_order=4.0), static=True)
+        elif obs.kind[m] == 0:
+            arch = rr.LineStrips2D([circle_strip(cx, cy, float(obs.radius[m]))],
+                                   colors=OBSTACLE_RGBA, radii=0.15, labels=label, draw_order=5.0)
         else:
-            quarter = _axis_aligned(float(obs.angle[m]))
+            quarter = _axis_aligned(float(obs.angle[m])) if obs.kind[m] == 1 else None
             if quarter is not None:
                 hx, hy = (obs.half[m] if quarter == 0 else obs.half[m, ::-1])
                 arch = rr.Boxes2D(centers=[[cx, cy]], half_sizes=[[float(hx), float(hy)]],
                                   colors=OBSTACLE_RGBA, radii=0.15, labels=label, draw_order=5.0)
             else:
-                ring = np.vstack([verts[m], verts[m][:1]])
-                arch = rr.LineStrips2D([ring], colors=OBSTACLE_RGBA, radii=0.15, labels=label,
-                                       draw_order=5.0)
+                arch = rr.LineStrips2D([obstacle_ring(obs, m)], colors=OBSTACLE_RGBA, radii=0.15,
+                                       labels=label, draw_order=5.0)
         rec.log(obstacle_path(m), arch, static=True)
     for i, uid in enumerate(f.ids):
         rec.log(uav_path(uid), rr.Points2D.from_fields(radii=style.uav_radius_m, draw_order=50.0),
@@ -361,7 +418,7 @@ class LiveLogger:
 
     def __init__(self, rec: rr.RecordingStream, formation: Formation,
                  obstacles: ObstacleSet | Sequence[dict[str, Any]] = (), *,
-                 style: Style = DEFAULT_STYLE, static: bool = True) -> None:
+                 style: Style = DEFAULT_STYLE, static: bool = True, until_s: float = 60.0) -> None:
         self.rec = rec
         self.formation = formation
         self.style = style
@@ -378,8 +435,11 @@ class LiveLogger:
         self._layout = virtual_leader_layout(formation)
         self._pairs = list(formation.links)
         self._link_class: np.ndarray | None = None
+        self._motion = obstacle_motion(obstacles)
+        self._moving = moving_obstacles(self._motion)
+        self._obstacles_t = -math.inf  # sim time of the moving obstacles last logged
         if static:
-            log_static(rec, formation, obstacles, style)
+            log_static(rec, formation, obstacles, style, until_s)
 
     def _time(self, t_s: float) -> None:
         self.rec.set_time(TIMELINE, duration=float(t_s))
@@ -427,6 +487,10 @@ class LiveLogger:
         """Slots, targets, virtual leaders, links and deviations from the states ``at`` one
         instant (default: the newest state logged of each UAV)."""
         f, rec = self.formation, self.rec
+        if self._moving and t_s - self._obstacles_t >= 1.0 / OBSTACLE_HZ - 1e-9:
+            self._obstacles_t = t_s
+            self._time(t_s)
+            log_moving_obstacles(rec, self._motion, np.array([t_s]))
         if at is None:
             at = FormationState(self._x, self._y, self._psi, self._age, self._target)
         x, y, psi, age, target = at

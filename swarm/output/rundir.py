@@ -1,7 +1,8 @@
 """Run directories: written under a temporary name and renamed when complete.
 
 A run directory holds ``metrics.json``, ``timeseries.csv``, ``trajectories.png``,
-``errors.png``, the resolved ``config.toml`` and ``run.json``; runtimes add
+``errors.png`` (and ``clearance.png`` if the run has obstacles), the resolved
+``config.toml`` and ``run.json``; runtimes add
 ``logs/`` and recordings. It is complete or absent, never half-written.
 """
 
@@ -259,10 +260,12 @@ def write_run_files(r: RunResult, tmp: Path, argv: list[str], *, figures: bool =
     ]
     steps += [(getattr(w, "filename", "recording"), lambda p, w=w: w(tmp, r)) for w in writers or []]
     if figures:
-        from swarm.output.plots import plot_errors, plot_trajectories  # matplotlib: only for figures
+        from swarm.output.plots import plot_clearance, plot_errors, plot_trajectories  # matplotlib: only here
 
         steps += [("trajectories.png", lambda p: plot_trajectories(r, p)),
                   ("errors.png", lambda p: plot_errors(r, p))]
+        if r.obstacles:
+            steps.append(("clearance.png", lambda p: plot_clearance(r, p)))
     for name, write in steps:
         try:
             write(tmp / name)
