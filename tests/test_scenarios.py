@@ -54,3 +54,45 @@ def test_maintenance_halves_peak_deviation_hex_straight(seed):
     for uid in ("6", "7"):
         assert on[uid]["peak_deviation_in_avoidance_m"] <= 0.5 * off[uid]["peak_deviation_in_avoidance_m"]
         assert not off[uid]["maintenance_intervals"]
+
+
+# ------------------------------------------------------------------ crossing (beyond the paper)
+# The [safety] override that turns the CBF safety filter on (swarm/core/agent/safety.py, written
+# on another branch): adjust it to that table's key when merging.
+SAFETY_ON = ["safety.enabled=true"]
+
+
+def crossing_acceptance(r):
+    """What `crossing` must show with the safety filter on: no contact with the moving
+    pentagon or between UAVs, every clearance above the UAV radius, back in formation."""
+    m = r.metrics
+    radius = r.scenario.uav_radius_m
+    assert m["obstacle_collisions"] == 0 and m["obstacle_penetrations"] == 0
+    assert m["inter_uav_collisions"] == 0
+    for uid, u in m["uav"].items():
+        assert u["min_clearance_m"] >= radius, uid
+    assert m["final_max_deviation_m"] < 0.5
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_crossing_with_the_safety_filter(seed):
+    pytest.importorskip("swarm.core.agent.safety", reason="the CBF safety filter is not on this branch")
+    crossing_acceptance(run_inprocess(load_scenario("crossing", SAFETY_ON, seed=seed)))
+
+
+def test_crossing_without_the_filter_is_what_the_paper_mode_does():
+    """The paper's avoidance mode alone (README, docs/ALGORITHM.md §13): it sees the pentagon
+    where it is, moves 3 and 5 in towards the leader's line (Eq 19 stops them there), and the
+    pentagon, crossing that line, reaches them: 3 passes at 0.24 m, 5 touches it; 2, pulled
+    onto the same line from the other side, comes within 0.13 m of 3. The formation is back
+    within 0.1 m of its slots at the end."""
+    r = run("crossing", 1)
+    m = r.metrics
+    assert set(m["avoiders"]) == {2, 3, 4, 5}
+    assert m["obstacle_collisions"] == 2 and m["inter_uav_collisions"] == 1
+    assert m["uav"]["3"]["min_clearance_m"] == pytest.approx(0.24, abs=0.01)
+    assert m["uav"]["5"]["min_clearance_m"] == pytest.approx(-0.02, abs=0.01)
+    assert m["min_interagent_pair"] == [2, 3] and m["min_interagent_distance_m"] < 0.5
+    assert m["final_max_deviation_m"] < 0.1
+    with pytest.raises(AssertionError):
+        crossing_acceptance(r)
