@@ -83,8 +83,8 @@ def test_crossing_with_the_safety_filter(seed):
 def test_crossing_without_the_filter_is_what_the_paper_mode_does():
     """The paper's avoidance mode alone (README, docs/ALGORITHM.md §13): it sees the pentagon
     where it is, moves 3 and 5 in towards the leader's line (Eq 19 stops them there), and the
-    pentagon, crossing that line, reaches them: 3 passes at 0.24 m, 5 touches it; 2, pulled
-    onto the same line from the other side, comes within 0.13 m of 3. The formation is back
+    pentagon, crossing that line, reaches them: 3 passes at 0.24 m, 5 touches it; 2, sent
+    to the same line once the pentagon straddles it (y_obs = 0), comes within 0.13 m of 3. The formation is back
     within 0.1 m of its slots at the end."""
     r = run("crossing", 1)
     m = r.metrics
