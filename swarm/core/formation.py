@@ -208,23 +208,37 @@ def formation_from_dict(data: dict[str, Any], source: str = "<dict>") -> Formati
         a = index[ld[0]]
         b = index[ld[-1]]
         leader_idx[i] = (a, b)
-        if a != b:
-            ab = S[b] - S[a]
-            nab = float(ab @ ab)
-            if nab == 0.0:
-                raise ConfigError(src, f"uav[id={ids[i]}].leaders",
-                                  "the two leaders share a slot: lateral virtual leader undefined")
-            lam[i] = float((S[i] - S[a]) @ ab) / nab  # Section 4: place between a and b
-        B = (1.0 - lam[i]) * S[a] + lam[i] * S[b]
-        dx_a[i] = S[i, 0] - S[a, 0]  # longitudinal virtual leader ahead of a (Eq 10)
-        dx_b[i] = S[i, 0] - S[b, 0]
-        dy[i] = S[i, 1] - B[1]  # lateral virtual leader offset (Eq 10)
+        try:
+            lam[i], dx_a[i], dx_b[i], dy[i] = link_offsets(S, i, a, b)
+        except ValueError:
+            raise ConfigError(src, f"uav[id={ids[i]}].leaders",
+                              "the two leaders share a slot: lateral virtual leader undefined") from None
     f = Formation(
         name=name, ids=tuple(ids), slots=S, leaders=tuple(leaders), constraint=tuple(constraint),
         root=root, leader_idx=leader_idx, n_leaders=n_leaders, lam=lam, dx_a=dx_a, dx_b=dx_b,
         dy=dy, layer=np.array([layer[i] for i in range(n)], dtype=int), source=source,
     )
     return f
+
+
+def link_offsets(S: Array, i: int, a: int, b: int) -> tuple[float, float, float, float]:
+    """Offsets ``(lam, dx_a, dx_b, dy)`` of follower ``i`` flying by leaders ``a`` and ``b``
+    (formation indices; b == a for one leader), derived from the slots ``S`` (N, 2).
+
+    Section 4's construction: the lateral virtual leader sits at ``B = (1 - lam) S_a +
+    lam S_b`` with lam the projection of i's slot on the segment ab, the longitudinal
+    virtual leaders dx_a, dx_b ahead of a and b (Eq 10), and dy is i's lateral offset
+    from B. ValueError if a != b share a slot (B undefined)."""
+    lam = 0.0
+    if a != b:
+        ab = S[b] - S[a]
+        nab = float(ab @ ab)
+        if nab == 0.0:
+            raise ValueError("the two leaders share a slot")
+        lam = float((S[i] - S[a]) @ ab) / nab  # Section 4: place between a and b
+    B = (1.0 - lam) * S[a] + lam * S[b]
+    # longitudinal virtual leaders ahead of a and b, lateral virtual leader offset (Eq 10)
+    return lam, float(S[i, 0] - S[a, 0]), float(S[i, 0] - S[b, 0]), float(S[i, 1] - B[1])
 
 
 def require_localizable(f: Formation) -> None:
@@ -327,6 +341,197 @@ def check_formation(f: Formation) -> BearingCheck:
     """IBR and bearing-localizability of a formation's graph with virtual leaders."""
     pos, edges, brg, leaders, _ = virtual_leader_graph(f)
     return check_bearing_graph(pos, edges, leaders, bearings=brg)
+
+
+# ---------------------------------------------------------------- re-parenting (beyond the paper)
+
+@dataclass(frozen=True)
+class Links:
+    """Who flies by whom when some UAVs are unavailable (:func:`reparent_links`); arrays
+    are indexed by formation index, as :class:`Formation`'s.
+
+    A row whose ``leader_idx`` is ``(i, i)`` is a root row: it flies the reference
+    trajectory shifted by its slot (``Formation.rel_slots``): the formation's root, and
+    the acting root that took over from a lost one."""
+
+    unavailable: frozenset[int]  # ids: lost, or back but not converged again
+    root: int  # the acting root (the formation's root unless it is unavailable)
+    leader_idx: np.ndarray  # (N, 2) int
+    lam: Array  # (N,)
+    dx_a: Array  # (N,) m
+    dx_b: Array  # (N,) m
+    dy: Array  # (N,) m
+    leaders: tuple[tuple[int, ...], ...]  # ids of each UAV's leaders (empty: a root row)
+    refused: tuple[int, ...] = ()  # ids kept on their formation links: the check failed
+
+    @property
+    def ref_dx(self) -> Array:
+        return 0.5 * (self.dx_a + self.dx_b)
+
+    @property
+    def pairs(self) -> tuple[tuple[int, int], ...]:
+        """``(leader, follower)`` formation indices of every link, as ``Formation.links``."""
+        out: list[tuple[int, int]] = []
+        for i, row in enumerate(self.leader_idx.tolist()):
+            if row[0] != i:
+                out += [(lead, i) for lead in dict.fromkeys(row)]
+        return tuple(out)
+
+
+def formation_links(f: Formation) -> Links:
+    """The formation's own links (nobody unavailable)."""
+    return Links(frozenset(), f.root, f.leader_idx, f.lam, f.dx_a, f.dx_b, f.dy, f.leaders)
+
+
+def acting_root(f: Formation, unavailable: frozenset[int] | set[int]) -> int | None:
+    """The UAV that flies the reference trajectory: the formation's root while it is
+    available, else the available UAV of layer 1 with the lowest id (the takeover rule,
+    docs/ALGORITHM.md §14); None if every layer-1 UAV is unavailable too."""
+    if f.ids[f.root] not in unavailable:
+        return f.root
+    cands = [i for i in range(f.n) if f.layer[i] == 1 and f.ids[i] not in unavailable]
+    return min(cands, key=lambda i: f.ids[i]) if cands else None
+
+
+def potential_leaders(f: Formation, i: int) -> tuple[int, ...]:
+    """Ids of every UAV that :func:`reparent_links` can make a leader of UAV index ``i``:
+    its ancestors and the layer-1 UAVs (a takeover), sorted. A runtime agent listens to
+    all of them from the start, so that it holds a new leader's states at once."""
+    if i == f.root:
+        return ()
+    seen: set[int] = set()
+    todo = list(f.leaders[i])
+    while todo:
+        u = todo.pop()
+        if u not in seen:
+            seen.add(u)
+            todo += f.leaders[f.index(u)]
+    seen.update(f.ids[j] for j in range(f.n) if f.layer[j] == 1)
+    seen.discard(f.ids[i])
+    return tuple(sorted(seen))
+
+
+def reparent_links(f: Formation, lost: frozenset[int] | set[int],
+                   rejoining: frozenset[int] | set[int] = frozenset()) -> Links:
+    """The links of formation ``f`` when the UAVs ``lost`` (ids) are gone and those
+    ``rejoining`` (ids: back, not converged again) may fly but lead nobody yet.
+
+    Beyond the paper (docs/ALGORITHM.md §14). With U = lost | rejoining:
+    - a follower's leader in U is replaced by that UAV's own leaders, recursively
+      (the lost root by the acting root, :func:`acting_root`); a follower keeps at
+      most two leaders: those of its own still available first, then the
+      replacements in order;
+    - every changed follower's offsets are recomposed from the slots
+      (:func:`link_offsets`), so its nominal slot is unchanged;
+    - the acting root, when it is not the formation's root, loses its leaders;
+    - the graph of the UAVs not lost is checked with :func:`require_localizable`;
+      a follower it names (and its followers, for the check) keeps its formation
+      links, listed in ``refused``.
+    The result depends only on ``f`` and the two sets (same inputs, same links)."""
+    U = frozenset(int(u) for u in lost) | frozenset(int(u) for u in rejoining)
+    if not U:
+        return formation_links(f)
+    lost = frozenset(int(u) for u in lost)
+    ids, index = f.ids, {u: k for k, u in enumerate(f.ids)}
+    root = acting_root(f, U)
+    memo: dict[int, list[int]] = {}
+
+    def replace(u: int) -> list[int]:  # the available UAVs that stand for unavailable u
+        if u not in memo:
+            if index[u] == f.root:
+                memo[u] = [ids[root]] if root is not None else []
+            else:
+                out: list[int] = []
+                for lead in f.leaders[index[u]]:
+                    out += replace(lead) if lead in U else [lead]
+                memo[u] = list(dict.fromkeys(out))
+        return memo[u]
+
+    new: dict[int, tuple[int, ...]] = {}
+    for i, uid in enumerate(ids):
+        ld = f.leaders[i]
+        if i == f.root or (root is not None and i == root):
+            new[i] = ()
+            continue
+        if uid in lost or not any(lead in U for lead in ld):  # a lost UAV flies nothing
+            new[i] = ld
+            continue
+        own = [lead for lead in ld if lead not in U]
+        subs: list[int] = []
+        for lead in ld:
+            if lead in U:
+                subs += [u for u in replace(lead) if u != uid and u not in own and u not in subs]
+        keep = set(own) | set(subs[: max(0, 2 - len(own))])
+        order: list[int] = []
+        for lead in ld:
+            order += [lead] if lead not in U else replace(lead)
+        cand = tuple(u for u in dict.fromkeys(order) if u in keep)
+        new[i] = cand if cand else ld  # nobody to fly by (no acting root): as before
+    refused: set[int] = set()
+    while True:
+        bad = _check_links(f, lost, U, new, refused)
+        if bad is None:
+            break
+        refused.add(bad)
+    for i in refused:
+        new[i] = f.leaders[i]
+    S = f.slots
+    leader_idx, lam = f.leader_idx.copy(), f.lam.copy()
+    dx_a, dx_b, dy = f.dx_a.copy(), f.dx_b.copy(), f.dy.copy()
+    for i in range(f.n):
+        if new[i] == f.leaders[i]:
+            continue
+        if not new[i]:
+            leader_idx[i] = (i, i)
+            lam[i] = dx_a[i] = dx_b[i] = dy[i] = 0.0
+            continue
+        a, b = index[new[i][0]], index[new[i][-1]]
+        leader_idx[i] = (a, b)
+        lam[i], dx_a[i], dx_b[i], dy[i] = link_offsets(S, i, a, b)
+    return Links(U, f.root if root is None else root, leader_idx, lam, dx_a, dx_b, dy,
+                 tuple(new[i] for i in range(f.n)), tuple(sorted(ids[i] for i in refused)))
+
+
+def _check_links(f: Formation, lost: frozenset[int], U: frozenset[int],
+                 new: dict[int, tuple[int, ...]], refused: set[int]) -> int | None:
+    """The index of the first follower that makes the re-parented graph fail the
+    localizability check of a formation (:func:`require_localizable`, as a scenario's
+    formation is checked), or None. The graph: every UAV not lost, with its new
+    leaders; roots that lead nobody (a rejoining root) and refused followers, with
+    those that fly by them, are left out."""
+    ids = f.ids
+    # left out: refused followers, those still flying by a lost UAV (no replacement)
+    out: set[int] = set(refused) | {i for i in range(f.n) if any(u in lost for u in new[i])}
+    changed = True
+    while changed:  # followers of left-out UAVs are left out too
+        changed = False
+        for i in range(f.n):
+            if i not in out and any(f.index(u) in out for u in new[i]):
+                out.add(i)
+                changed = True
+    uavs: list[dict[str, Any]] = []
+    leads = {u for i in range(f.n) for u in new[i]}
+    for i, uid in enumerate(ids):
+        if uid in lost or i in out:
+            continue
+        if not new[i] and uid in U and uid not in leads:
+            continue  # a rejoining root: flies its trajectory, leads nobody yet
+        u: dict[str, Any] = {"id": uid, "slot": [float(v) for v in f.slots[i]]}
+        if new[i]:
+            u["leaders"] = list(new[i])
+        if f.constraint[i] != "virtual":
+            u["constraint"] = f.constraint[i]
+        uavs.append(u)
+    changed_ids = [ids[i] for i in range(f.n) if new[i] != f.leaders[i] and i not in out and new[i]]
+    if not changed_ids:
+        return None
+    try:
+        g = formation_from_dict({"name": f.name, "uav": uavs}, source=f.source)
+        require_localizable(g)
+    except ConfigError as e:
+        named = [u for u in changed_ids if e.key.startswith(f"uav[id={u}]")]
+        return f.index(named[0] if named else changed_ids[0])
+    return None
 
 
 # ---------------------------------------------------------------- built-ins
