@@ -118,14 +118,18 @@ class Avoidance:
     def __init__(self, side: Array, xl: Array, xh: Array, d_safe_m: float,
                  hysteresis_m: float) -> None:
         self.n = side.size
-        self.side = side
-        self.neg_side = -side
-        self.xl, self.xh = xl, xh
-        self.xlh = np.stack([xl, xh])[:, :, None]  # (2, n, 1) the window as [xl, xh]
+        self.set_window(side, xl, xh)
         self.d_safe_m, self.hysteresis_m = float(d_safe_m), float(hysteresis_m)
         self.obstacles = ObstacleSet.empty()
         self.geom = ObstacleGeometry(self.obstacles)
         self.sensed = np.zeros((self.n, 0), dtype=bool)
+
+    def set_window(self, side: Array, xl: Array, xh: Array) -> None:
+        """Each member's side and longitudinal window (at start, and after re-parenting)."""
+        self.side = side
+        self.neg_side = -side
+        self.xl, self.xh = xl, xh
+        self.xlh = np.stack([xl, xh])[:, :, None]  # (2, n, 1) the window as [xl, xh]
 
     def on_obstacles(self, obstacles: ObstacleSet, sensed: np.ndarray | None = None) -> None:
         """Obstacles and which members sense each (n, M); None: every member senses all."""

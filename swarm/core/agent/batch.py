@@ -36,7 +36,7 @@ from swarm.core.agent.leaders import LeaderCache
 from swarm.core.config import AvoidanceConfig, ControlConfig, Scenario
 from swarm.core.enums import Mode
 from swarm.core.faults_config import FaultsConfig
-from swarm.core.formation import Formation
+from swarm.core.formation import Formation, Links
 from swarm.core.geometry import Array, as_selector
 from swarm.core.messages import StateMsg
 from swarm.core.obstacles import ObstacleSet
@@ -179,6 +179,14 @@ class AgentBatch:
         self.avoiding = np.zeros(n, dtype=bool)
         self.mode = np.where(self.is_root, int(Mode.LEADER), int(Mode.WAITING))
         self.a_m = np.zeros(n)
+        # root rows that are not the formation's root (an acting root, after re-parenting):
+        # row -> its slot relative to the root's, m (docs/ALGORITHM.md §14)
+        self._root_shift: dict[int, tuple[float, float]] = {}
+        self._derive()
+
+    def _derive(self) -> None:
+        """What follows from the links: constants, root rows, the fast paths."""
+        n = self.n
         self._k = _Consts.of(self)
         self._roots = [int(i) for i in np.flatnonzero(self.is_root)]
         self._fol = as_selector(np.flatnonzero(self.is_follower), n)
@@ -194,6 +202,43 @@ class AgentBatch:
         (:meth:`AgentParams.for_scenario`)."""
         return cls(f, members, AgentParams.for_scenario(s, track_staleness=track_staleness, dt_s=dt_s),
                    from_config(s.leader))
+
+    def set_links(self, links: Links) -> np.ndarray:
+        """Fly ``links`` (re-parenting, beyond the paper: docs/ALGORITHM.md §14); the rows
+        whose links changed. ONE method for every engine: the in-process engine calls it
+        on its batch of all UAVs, each runtime agent on its batch of one.
+
+        A changed row takes its new leaders' indices and offsets (recomposed from the
+        slots, so its nominal slot is unchanged), keeps its integral and its lateral
+        displacement ``dy_cmd - dy_nom`` (so its target does not jump), and forgets the
+        states of the leaders it no longer has (:meth:`LeaderCache.relink`: it waits for
+        each new leader's next state). A row whose ``leader_idx`` is itself is a root
+        row: it flies the reference trajectory shifted by its slot (the takeover)."""
+        m = self.members
+        li = links.leader_idx[m]
+        lam, dx_a, dx_b, dy = links.lam[m], links.dx_a[m], links.dx_b[m], links.dy[m]
+        rows = np.flatnonzero((li != self.leader_idx).any(axis=1) | (lam != self.lam)
+                              | (dx_a != self.dx_a) | (dx_b != self.dx_b) | (dy != self.dy_nom))
+        if not rows.size:
+            return rows
+        self.dy_cmd[rows] += dy[rows] - self.dy_nom[rows]
+        self.leader_idx = li.copy()
+        self.lam, self.dx_a, self.dx_b, self.dy_nom = lam.copy(), dx_a.copy(), dx_b.copy(), dy.copy()
+        self.ref_dx = 0.5 * (self.dx_a + self.dx_b)
+        self.side = np.sign(self.dy_nom)
+        self.is_root = li[:, 0] == m
+        self.is_follower = ~self.is_root
+        if self.is_root.any() and self.trajectory is None:
+            raise ValueError("an acting root needs the trajectory")
+        rel = self.formation.rel_slots
+        self._root_shift = {int(r): (float(rel[m[r], 0]), float(rel[m[r], 1]))
+                            for r in np.flatnonzero(self.is_root) if m[r] != self.formation.root}
+        self.leaders.relink(self.leader_idx, self.is_follower)
+        ac, P = self.params.avoidance, self.params
+        self.avoidance.set_window(self.side, self.ref_dx - ac.look_behind_m,
+                                  self.ref_dx + ac.look_ahead_s * P.cruise_speed_mps)
+        self._derive()
+        return rows
 
     def reset(self, rows: Sequence[int]) -> None:
         """Forget everything of these members (a restarted agent process)."""
@@ -280,6 +325,12 @@ class AgentBatch:
         r = self.trajectory.reference(now)
         rpx, rpy = r.p.tolist()
         rvx, rvy = r.v.tolist()
+        shift = self._root_shift.get(i)
+        if shift is not None:  # an acting root: the trajectory moved to its slot (§14)
+            cr, sr = math.cos(r.psi), math.sin(r.psi)
+            ox, oy = cr * shift[0] - sr * shift[1], sr * shift[0] + cr * shift[1]
+            rpx, rpy = rpx + ox, rpy + oy
+            rvx, rvy = rvx - r.w * oy, rvy + r.w * ox  # v + w x (R s)
         psi = float(self.psi[i])
         c, s = math.cos(psi), math.sin(psi)
         px, py = self.p[i].tolist()

@@ -55,6 +55,12 @@ class LeaderCache:
         self.trig = np.zeros((2, n, 2))
         self.trig[..., 0] = 1.0
         self.trig_ok = False
+        self._index_of_id = {int(uid): i for i, uid in enumerate(ids)}
+        self._index()
+
+    def _index(self) -> None:
+        """The lookups of the links (at start and after :meth:`relink`)."""
+        n, is_follower, leader_idx = self.n, self.is_follower, self.leader_idx
         # formation index -> (members, columns) that follow it (grouped by a stable sort:
         # one np.nonzero per leader is quadratic in n)
         self._followers_of: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -68,11 +74,29 @@ class LeaderCache:
             if end > start:
                 self._followers_of[int(g[start])] = (r[start:end], c[start:end])
             start = end
-        self._index_of_id = {int(uid): i for i, uid in enumerate(ids)}
         self._slots: dict[int, list[tuple[int, int, int]]] = {}
         fol = np.flatnonzero(is_follower)
         self._fol = as_selector(fol, n)
         self._li_fol = leader_idx[self._fol].T  # (2, followers)
+
+    def relink(self, leader_idx: np.ndarray, is_follower: np.ndarray) -> np.ndarray:
+        """New links (re-parenting, beyond the paper: docs/ALGORITHM.md §14). A column
+        whose leader changed (or a row that became or stopped being a root row) forgets
+        what it held: the first state of its new leader it takes is the next one received
+        (newest by ``seq`` again from -1); the other columns keep theirs. Returns the
+        (n, 2) mask of the columns reset."""
+        reset = (leader_idx != self.leader_idx) | (is_follower != self.is_follower)[:, None]
+        self.leader_idx = leader_idx
+        self.is_follower = is_follower
+        r, c = np.nonzero(reset)
+        self.t[r, c] = -np.inf
+        self.seq[r, c] = -1
+        self.have[r, c] = ~is_follower[r]
+        self.v[c, r] = 0.0
+        self.w[c, r] = 0.0
+        self.trig_ok = False
+        self._index()
+        return reset
 
     def reset(self, rows: np.ndarray) -> None:
         """Forget what these members held (a restarted agent process)."""
