@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from swarm.core.formation import Formation
 from swarm.core.geometry import Array
 
 
@@ -91,3 +92,14 @@ def nominal_slots(p_root: Array, psi_root: float, rel_slots: Array) -> Array:
     out[:, 0] = p_root[0] + c * rel_slots[:, 0] - s * rel_slots[:, 1]
     out[:, 1] = p_root[1] + s * rel_slots[:, 0] + c * rel_slots[:, 1]
     return out
+
+
+def root_frame(f: Formation, r: int, p: Array, psi: Array) -> tuple[Array, float]:
+    """Where the formation's root would be (position, heading) if UAV index ``r`` flies its
+    slot: r's state moved back by its slot (the root's own state when ``r`` is the root)."""
+    if r == f.root:
+        return p[r], float(psi[r])
+    c, s = math.cos(float(psi[r])), math.sin(float(psi[r]))
+    rel = f.rel_slots[r]
+    return (np.array([p[r, 0] - (c * rel[0] - s * rel[1]), p[r, 1] - (s * rel[0] + c * rel[1])]),
+            float(psi[r]))

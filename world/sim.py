@@ -23,7 +23,7 @@ from swarm.core.formation import Formation
 from swarm.core.geometry import Array
 from swarm.core.obstacles import ObstacleSet
 from world.dynamics import heading_trig, integrate, saturate, saturation_bounds
-from world.recorder import Recorder, nominal_slots
+from world.recorder import Recorder, nominal_slots, root_frame
 
 
 def initial_state(s: Scenario, f: Formation, rng: np.random.Generator) -> tuple[Array, Array]:
@@ -79,11 +79,17 @@ class WorldSim:
         return c, c <= self._range
 
     def record(self, clearance: Array | None, mode: np.ndarray, target: Array, a_m: Array,
-               cmd: Array, age: Array | None = None) -> None:
+               cmd: Array, age: Array | None = None, root: int | None = None) -> None:
+        """Record tick k; the slots are composed from the true state of ``root`` (the
+        acting root after a takeover, docs/ALGORITHM.md §14; default the formation's)."""
         if self.recorder is None:
             return
-        root = self.formation.root
-        slot = nominal_slots(self.p[root], float(self.psi[root]), self.rel_slots)
+        f = self.formation
+        if root is None or root == f.root:
+            root = f.root
+            slot = nominal_slots(self.p[root], float(self.psi[root]), self.rel_slots)
+        else:
+            slot = nominal_slots(*root_frame(f, root, self.p, self.psi), self.rel_slots)
         if clearance is None:
             cm = None
         else:

@@ -2,6 +2,7 @@
 
     for each tick k:
         events = ticker.due()            # [[faults.process]] kills and restarts of tick k
+        links = ticker.begin()           # who flies by whom at tick k (re-parenting)
         clearance, sensed = sim.sense()
         ... the agents act on tick k (in-process: one batch; runtime: over the mesh) ...
         ticker.finish(cmd, mode, target, a_m, clearance, ...)
@@ -17,8 +18,10 @@ from __future__ import annotations
 import numpy as np
 
 from swarm.core.enums import Mode
+from swarm.core.formation import Links
 from swarm.core.geometry import Array
 from world.ledger import RunLedger
+from world.resilience import Resilience
 from world.sim import WorldSim
 
 _NONE: list[tuple[str, int]] = []
@@ -32,6 +35,14 @@ class Ticker:
         self.sim = sim
         self.ledger = ledger
         self.schedule = schedule or {}
+        s = sim.scenario
+        self.resilience = Resilience(sim.formation, s.resilience, ledger, s.dt_s)
+
+    def begin(self) -> Links:
+        """Tick k, after its kills and restarts: the links the agents fly at tick k
+        (re-parenting, :mod:`world.resilience`); ``resilience.announced`` holds those whose
+        leaders' states travel from this tick on."""
+        return self.resilience.begin(self.sim.k, self.sim.t)
 
     @property
     def k(self) -> int:
@@ -68,5 +79,8 @@ class Ticker:
             mode[dead] = int(Mode.WAITING)
             target[dead] = self.sim.p[dead]
             a_m[dead] = 0.0
-        self.sim.record(clearance, mode, target, a_m, cmd, age)
+        res = self.resilience
+        self.sim.record(clearance, mode, target, a_m, cmd, age, root=res.fly.root)
+        if res.rejoining:
+            res.end(self.sim.t, self.sim.p, self.sim.psi)
         self.sim.advance(cmd, heading_trig)

@@ -115,6 +115,18 @@ class VerdictConfig:
 
 
 @dataclass
+class ResilienceConfig:
+    """Re-parenting when a UAV is lost (beyond the paper; docs/ALGORITHM.md §14). The paper
+    loses no UAV, so its scenarios fly the same with or without it."""
+
+    reparent: bool = _f(True, "a lost UAV's followers fly by its own leaders (its single leader: "
+                        "the lowest id of layer 1 takes over); false: they keep following it")
+    rejoin_m: float = _f(0.5, "a restarted UAV leads again once within this of its slot, m "
+                         "(the convergence threshold of [metrics])", positive=True)
+    rejoin_hold_s: float = _f(1.0, "... for this long without a break, s", lo=0.0)
+
+
+@dataclass
 class ObstacleConfig:
     """One obstacle: a circle or a rotated rectangle."""
 
@@ -142,6 +154,7 @@ class Scenario:
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     verdict: VerdictConfig = field(default_factory=VerdictConfig)
+    resilience: ResilienceConfig = field(default_factory=ResilienceConfig)
     obstacle: list[ObstacleConfig] = field(default_factory=list)
     faults: FaultsConfig | None = None  # the [faults] table; None: no fault layer
     source: str = field(default="<built-in>", metadata={"internal": True})
@@ -203,7 +216,8 @@ def _plain(v: Any) -> Any:
 
 
 SECTIONS = {"leader": LeaderConfig, "init": InitConfig, "control": ControlConfig,
-            "avoidance": AvoidanceConfig, "metrics": MetricsConfig, "verdict": VerdictConfig}
+            "avoidance": AvoidanceConfig, "metrics": MetricsConfig, "verdict": VerdictConfig,
+            "resilience": ResilienceConfig}
 
 
 def _check_value(src: str, key: str, f: dataclasses.Field[Any], typ: Any, v: Any) -> Any:

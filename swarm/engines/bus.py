@@ -21,7 +21,7 @@ import numpy as np
 from faults.layer import DelayQueue, FaultLayer, usable
 from swarm.core.agent import AgentBatch, StepOutput
 from swarm.core.faults_config import FaultsConfig
-from swarm.core.formation import Formation
+from swarm.core.formation import Formation, Links
 from swarm.core.geometry import Array
 from swarm.core.messages import StateMsg
 from swarm.wire import codec
@@ -42,6 +42,9 @@ class DirectBus:
         self.trig: Array | None = None
         self.rejected = 0
         self._held = False  # a tick's states are held (from the second tick on)
+
+    def set_links(self, links: Links, leader_idx: np.ndarray) -> None:
+        """Re-parenting: every UAV's state is at hand already (whole arrays)."""
 
     def deliver(self, batch: AgentBatch, t: float, alive: np.ndarray) -> None:
         if self._held:
@@ -65,7 +68,19 @@ class FaultBus:
         self.queue = DelayQueue()
         self.dt = dt_s
         self.rejected = 0
+        self.links = f.links
+        self.leader_idx = f.leader_idx  # the links the batch flies (a state's ``stale``)
         self._corrupts = {(j, i): self.layer.corrupts(f.ids[j], f.ids[i]) for j, i in f.links}
+
+    def set_links(self, links: Links, leader_idx: np.ndarray) -> None:
+        """Re-parenting (docs/ALGORITHM.md §14): from this tick the states travel along
+        ``links``; ``leader_idx`` is what the batch flies now (for ``stale``)."""
+        f = self.f
+        self.links = links.pairs
+        self.leader_idx = leader_idx
+        for j, i in self.links:
+            if (j, i) not in self._corrupts:
+                self._corrupts[(j, i)] = self.layer.corrupts(f.ids[j], f.ids[i])
 
     def publish(self, k: int, t: float, p: Array, psi: Array, out: StepOutput, alive: np.ndarray,
                 trig: Array | None = None) -> None:
@@ -73,7 +88,7 @@ class FaultBus:
         f = self.f
         ids = f.ids
         msgs: dict[int, tuple[StateMsg, bytes | None]] = {}
-        for j, i in f.links:
+        for j, i in self.links:
             if not alive[j]:
                 continue
             if j not in msgs:
@@ -92,7 +107,7 @@ class FaultBus:
         if out.stale is None or not out.stale[j].any():
             return ()
         f = self.f
-        return tuple(f.ids[g] for g in sorted({int(v) for v in f.leader_idx[j][out.stale[j]]}))
+        return tuple(f.ids[g] for g in sorted({int(v) for v in self.leader_idx[j][out.stale[j]]}))
 
     def deliver(self, batch: AgentBatch, t: float, alive: np.ndarray) -> None:
         """Hand every message due by tick time ``t`` to its live receiver."""

@@ -41,6 +41,8 @@ def run_inprocess(s: Scenario, *, record: bool = True,
     bus: DirectBus | FaultBus = DirectBus(f) if fc is None else FaultBus(f, fc, s.seed, s.dt_s)
     alive = ledger.alive
     faults_due = ticker.schedule  # the [[faults.process]] events, by tick
+    res = ticker.resilience
+    flown, sent = res.fly, res.announced
     for k in range(sim.n_ticks):
         t = sim.t
         if faults_due:
@@ -49,6 +51,13 @@ def run_inprocess(s: Scenario, *, record: bool = True,
                     ledger.kill(uid, t)
                 elif ledger.readmit(uid, t):
                     batch.reset([f.index(uid)])
+            # re-parenting (docs/ALGORITHM.md §14): fly links(U(k-1)), send along links(U(k))
+            links = ticker.begin()
+            if links is not flown or res.announced is not sent:
+                if links is not flown:
+                    batch.set_links(links)
+                flown, sent = links, res.announced
+                bus.set_links(sent, batch.leader_idx)
         clearance, sensed = sim.sense()
         # cos and sin of the headings, computed once for the world, the agents' own
         # headings and (next tick) their leaders' headings
@@ -73,4 +82,8 @@ def run_inprocess(s: Scenario, *, record: bool = True,
     extra = {"verdict": verdict(Evidence(ledger.ids, sim.n_ticks, lost=list(ledger.lost_log),
                                          killed=set(ledger.killed)), s.verdict),
              **ledger.extra(s.dt_s, sim.n_ticks, faulted=fc is not None)}
+    if res.log:
+        extra["reparenting"] = res.extra(rec.t if rec is not None else None,
+                                         rec.deviation if rec is not None else None,
+                                         s.metrics.converged_m)
     return RunResult(s, f, rec, metrics, str(Engine.INPROC), sim.obstacles.to_dicts(), extra)
