@@ -172,7 +172,7 @@ def test_wrong_sender_id_rejected() -> None:
     codec.decode("cmd", codec.encode(cmd), sender=5)  # the right one passes
 
 
-@pytest.mark.parametrize("v", [0, 1, 3, 99, _DROP, "2", 2.0])  # this is version 2
+@pytest.mark.parametrize("v", [0, 1, 2, 4, 99, _DROP, "3", 3.0])  # this is version 3
 def test_wrong_version_rejected(v: object) -> None:
     assert _reject(_wire(v=v)).field == "v"
 
@@ -207,3 +207,11 @@ def test_unknown_kind() -> None:
 def test_encode_rejects_unknown_types() -> None:
     with pytest.raises(TypeError):
         codec.encode(object())  # type: ignore[arg-type]
+
+
+def test_tick_carries_the_rejoining_uavs() -> None:
+    t = TickMsg(5, 0.1, (2,), False, (4, 7))
+    assert codec.decode("tick", codec.encode(t)) == t
+    w = codec.to_wire(t)
+    w.pop("rejoining")
+    assert _reject(msgpack.packb(w), "tick", None).field == "rejoining"

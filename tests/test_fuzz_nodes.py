@@ -54,7 +54,8 @@ def fields(kind: str, uav: Any = None) -> st.SearchStrategy[dict[str, Any]]:
         "pose": {"uav": u, "seq": seq, "t_s": floats, "x_m": floats, "y_m": floats, "psi_rad": floats,
                  "obstacles_seq": seq},
         "obstacles": {"uav": u, "seq": seq, "t_s": floats, "obstacles": st.lists(obstacle, max_size=4)},
-        "tick": {"seq": seq, "t_s": floats, "lost": st.lists(ids, max_size=4), "done": st.booleans()},
+        "tick": {"seq": seq, "t_s": floats, "lost": st.lists(ids, max_size=4), "done": st.booleans(),
+                 "rejoining": st.lists(ids, max_size=4)},
         "report": {"uav": u, "steps": uints, "deadline_misses": uints, "step_p99_ms": floats, "cpu_s": floats,
                    "rss_mb": floats, "rejected": uints, "loop_s": floats, "loop_cpu_s": floats,
                    "latency_us": st.lists(floats, max_size=4), "rx_latency_us": st.lists(floats, max_size=4),
@@ -134,7 +135,8 @@ def test_agent_takes_any_accepted_message(engine: Engine, uav: int, first: tuple
     now = 0.0
     # tick 0 with a fuzzed pose and obstacle set of its own: the batch steps on them
     zero = {"seq": 0, "t_s": 0.0}
-    preamble = [("tick", {**zero, "lost": [], "done": False}), ("obstacles", {**first[1], **zero, "uav": uav}),
+    preamble = [("tick", {**zero, "lost": [], "done": False, "rejoining": []}),
+                ("obstacles", {**first[1], **zero, "uav": uav}),
                 ("pose", {**first[0], **zero, "uav": uav, "obstacles_seq": 0})]
     for kind, d in [*preamble, *msgs]:
         feed_agent(node, kind, d, now)

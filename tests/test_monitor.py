@@ -110,9 +110,9 @@ def invalid_messages(keys: Keys) -> list[tuple[str, bytes, str]]:
         (keys.state(99), msgpack.packb(dict(good, uav=99)), "state"),  # not in the formation
         (keys.cmd(2), b"", "cmd"),
         (keys.tick, msgpack.packb({"v": codec.SCHEMA_VERSION, "kind": "tick", "seq": -1, "t_s": 0.0, "lost": [],
-                                   "done": False}), "tick"),
+                                   "done": False, "rejoining": []}), "tick"),
         (keys.tick, msgpack.packb({"v": codec.SCHEMA_VERSION, "kind": "tick", "seq": 1, "t_s": 0.0, "lost": [],
-                                   "done": 1}), "tick"),
+                                   "done": 1, "rejoining": []}), "tick"),
         (keys.report(2), b"\x00" * 10, "report"),
         (f"{keys.prefix}/uav/2/junk", b"x", "unknown"),
         (f"{keys.prefix}/world/nothing", b"x", "unknown"),

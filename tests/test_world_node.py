@@ -43,8 +43,7 @@ class FakeBus:
         # what an agent gets from the world's queryable
         self.cfg = codec.decode("config", codec.encode(self.world.config_reply()))
         self.nodes: dict[int, AgentNode] = {}
-        self.followers = {u: [v for v in self.f.ids if u in self.f.leaders[self.f.index(v)]]
-                          for u in self.f.ids}
+        self.followers = {u: [v for v in self.f.ids if v != u] for u in self.f.ids}
         self.rnd = random.Random(self.seed)
         self.sent: list[Any] = []  # every message the world sent, decoded
         self.launcher: list[tuple[str, int]] = []
@@ -94,8 +93,8 @@ class FakeBus:
                 uid = self.rnd.choice(ready)
                 out = self.nodes[uid].step_lockstep()
                 payload = codec.encode(out.state)
-                for v in self.followers[uid]:
-                    if v in self.nodes:
+                for v in self.followers[uid]:  # every agent that subscribed to uid's states
+                    if v in self.nodes and uid in self.nodes[v].listen:
                         msg = codec.decode("state", payload, sender=uid)
                         self.nodes[v].on_leader_state(msg, payload, now=msg.t_s)
                 self.world.on_message("state", codec.decode("state", payload, sender=uid), now=self.now)
@@ -186,29 +185,47 @@ def test_in_memory_lockstep_with_faults_equals_inprocess(name: str) -> None:
         assert mine[key] == ref[key], key
 
 
-def test_in_memory_kill_and_restart_equals_inprocess() -> None:
+@pytest.mark.parametrize("reparent", [False, True])
+def test_in_memory_kill_and_restart_equals_inprocess(reparent: bool) -> None:
     """[[faults.process]]: the world kills 2 at 10 s through the launcher and restarts it at
-    15 s: the same run as in-process, the dead UAV's record included."""
-    s = load_scenario("v-straight", ["duration_s=25.0",
+    15 s: the same run as in-process, the dead UAV's record included; with re-parenting, 4
+    flies by 1 from the tick after the kill, and by 2 again once 2 has converged."""
+    s = load_scenario("v-straight", ["duration_s=25.0", f"resilience.reparent={str(reparent).lower()}",
                                      "faults.process=[{uav=2, kill_at_s=10.0, restart_at_s=15.0}]"])
     bus = FakeBus(s, 5)
     w = bus.fly()
     assert bus.launcher == [("kill", 2), ("restart", 2)]
+    ref = run_inprocess(s)
     same_as_inprocess(s, w)
-    assert [e["text"] for e in w.ledger.events] == [
-        "uav 2: agent killed", "uav 4: leader link stale", "uav 2: agent restarted",
-        "uav 4: leader link fresh again"]  # 4 follows 2
+    texts = [e["text"] for e in w.ledger.events]
+    assert texts == [e["text"] for e in ref.extra["events"]]
+    if not reparent:
+        assert texts == ["uav 2: agent killed", "uav 4: leader link stale", "uav 2: agent restarted",
+                         "uav 4: leader link fresh again"]  # 4 follows 2
+        return
+    assert texts[:2] == ["uav 2: agent killed", "uav 4: re-parented: leaders [2] -> [1] (unavailable [2])"]
+    assert texts[2] == "uav 2: agent restarted" and texts[3].startswith("uav 2: converged again")
+    assert texts[4] == "uav 4: re-parented: leaders [1] -> [2] (all back)" and len(texts) == 5
+    assert w.result({}).extra["reparenting"] == ref.extra["reparenting"]
 
 
-def test_lost_leader_does_not_block_followers() -> None:
+@pytest.mark.parametrize("reparent", [False, True])
+def test_lost_leader_does_not_block_followers(reparent: bool) -> None:
     """V: 3 leads 5. 3's process dies at tick 100: the world repeats the tick with 3 lost
-    and 5 keeps stepping on 3's last state."""
-    s = load_scenario("v-straight", ["duration_s=4.0"])
+    and 5 keeps stepping on 3's last state (without re-parenting), or on 1's from tick 101
+    (with it: 3's own leader)."""
+    s = load_scenario("v-straight", ["duration_s=4.0", f"resilience.reparent={str(reparent).lower()}"])
     bus = FakeBus(s, 0)
     five = bus.nodes[5]
     w = bus.fly(lose_at={3: 100})
     assert five.steps == 200
-    assert five.batch.leaders.seq[0, 0] == 99  # the last state of 3 it got
+    if reparent:
+        assert five.leaders == (1,) and five.batch.leader_idx[0, 0] == s.flight_formation.index(1)
+        assert five.batch.leaders.seq[0, 0] == 198  # 1's state of the tick before the last
+        assert five.batch.dy_nom[0] == -20.0
+    else:
+        assert five.leaders == (3,)
+        assert five.batch.leaders.seq[0, 0] == 99  # the last state of 3 it got
     assert [d["uav"] for d in w.ledger.lost_log] == [3]
     assert w.sim.recorder is not None and (w.sim.recorder.cmd[101:, 2] == 0.0).all()  # 3 hovers
     ticks = [m for m in bus.sent if isinstance(m, TickMsg) and m.seq == 100]
@@ -264,3 +281,29 @@ def test_realtime_ticks_on_the_shell_clock() -> None:
         late += w.poll(100.0 + 3.5 * s.dt_s)
     assert [a.msg.seq for a in late if isinstance(a.msg, TickMsg)] == [1, 2, 3]
     assert w.late_ticks == 2 and w.max_behind_s == pytest.approx(2.5 * s.dt_s)
+
+
+@pytest.mark.parametrize(("name", "uav", "faults"), [
+    ("v-straight", 2, ()), ("hex-straight", 1, ()), ("hex-straight", 1, FAULTS),
+    ("v-straight", 2, FAULTS)])
+def test_in_memory_lockstep_reparenting_equals_inprocess(name: str, uav: int, faults: tuple[str, ...]) -> None:
+    """Re-parenting after a kill (the root's, in the hexagon: 2 takes over) happens at the
+    same tick in the agents, which learn it from the tick's lost list, as in the in-process
+    engine: the same run to the last bit, with the fault layer in every seam too."""
+    s = load_scenario(name, ["duration_s=17.0", f"faults.process=[{{uav={uav}, kill_at_s=15.0}}]",
+                             *faults])
+    w = FakeBus(s, 7).fly()
+    ref = run_inprocess(s)
+    same_as_inprocess(s, w)
+    res = w.result({}).extra
+    assert res["reparenting"] == ref.extra["reparenting"] and res["reparenting"]
+    assert all(e["t_s"] == 15.02 for e in res["reparenting"])  # one tick after the kill
+    if faults:
+        mine = w.ledger.extra(s.dt_s, w.sim.n_ticks, faulted=True)
+        for key in ("stale_fraction", "stale_time_s", "events"):
+            assert mine[key] == ref.extra[key], key
+        # the links into live agents (a killed agent's counters die with its process),
+        # the new ones (2's followers' from its leader) included
+        live = {k: v for k, v in ref.extra["faults"]["links"].items() if int(k.split("->")[1]) != uav}
+        assert mine["faults"]["links"] == live
+        assert any(f"{a}->{b}" in live for a, b in ((1, 4), (2, 3)))

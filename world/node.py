@@ -339,7 +339,8 @@ class WorldNode:
 
     # ------------------------------------------------------------ outputs
     def _tick_msg(self, done: bool = False) -> TickMsg:
-        return TickMsg(self.sim.k, self.sim.t, tuple(sorted(self.ledger.lost)), done)
+        return TickMsg(self.sim.k, self.sim.t, tuple(sorted(self.ledger.lost)), done,
+                       self.ticker.resilience.rejoining_ids)
 
     def _send_tick(self, *, only: set[int] | None = None) -> None:
         """Tick k: the obstacles of every live UAV whose sensed set changed (all of them
@@ -450,6 +451,7 @@ class WorldNode:
                 self.max_behind_s = max(self.max_behind_s, behind)
                 self._faults_realtime()
                 self._stalls_realtime(now)
+            self.ticker.begin()  # re-parenting: U(k) = lost | rejoining, in the tick
             self._clearance, self._sensed = self.sim.sense()
             self._send_tick()
             if self.lockstep:
@@ -592,6 +594,9 @@ class WorldNode:
                                  "rejected_messages": led.pop("rejected_messages"),
                                  "runtime": {**runtime, **self.runtime_stats()}}
         extra.update(led)
+        res = self.ticker.resilience
+        if res.log:
+            extra["reparenting"] = res.extra(rec.t, rec.deviation, s.metrics.converged_m)
         return RunResult(s, f, rec, metrics, str(self.engine), self.sim.obstacles.to_dicts(), extra)
 
     def runtime_stats(self) -> dict[str, Any]:

@@ -22,28 +22,10 @@ from typing import Any
 import numpy as np
 
 from swarm.core.config import ResilienceConfig
-from swarm.core.formation import Formation, Links, formation_links, reparent_links
+from swarm.core.formation import Formation, LinkCache, Links
 from swarm.core.geometry import Array
 from world.ledger import RunLedger
 from world.recorder import nominal_slots, root_frame
-
-
-class LinkCache:
-    """:func:`reparent_links` of one formation, computed once per (lost, rejoining)."""
-
-    def __init__(self, f: Formation) -> None:
-        self.f = f
-        self.none = formation_links(f)
-        self._held: dict[tuple[frozenset[int], frozenset[int]], Links] = {}
-
-    def get(self, lost: frozenset[int], rejoining: frozenset[int]) -> Links:
-        if not lost and not rejoining:
-            return self.none
-        key = (lost, rejoining)
-        got = self._held.get(key)
-        if got is None:
-            got = self._held[key] = reparent_links(self.f, lost, rejoining)
-        return got
 
 
 def _names(ids: tuple[int, ...]) -> str:

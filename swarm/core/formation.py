@@ -492,6 +492,24 @@ def reparent_links(f: Formation, lost: frozenset[int] | set[int],
                  tuple(new[i] for i in range(f.n)), tuple(sorted(ids[i] for i in refused)))
 
 
+class LinkCache:
+    """:func:`reparent_links` of one formation, computed once per (lost, rejoining)."""
+
+    def __init__(self, f: Formation) -> None:
+        self.f = f
+        self.none = formation_links(f)
+        self._held: dict[tuple[frozenset[int], frozenset[int]], Links] = {}
+
+    def get(self, lost: frozenset[int], rejoining: frozenset[int]) -> Links:
+        if not lost and not rejoining:
+            return self.none
+        key = (lost, rejoining)
+        got = self._held.get(key)
+        if got is None:
+            got = self._held[key] = reparent_links(self.f, lost, rejoining)
+        return got
+
+
 def _check_links(f: Formation, lost: frozenset[int], U: frozenset[int],
                  new: dict[int, tuple[int, ...]], refused: set[int]) -> int | None:
     """The index of the first follower that makes the re-parented graph fail the

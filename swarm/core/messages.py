@@ -72,6 +72,9 @@ class TickMsg:
     t_s: float
     lost: tuple[int, ...] = ()
     done: bool = False
+    # restarted UAVs that lead nobody until they converge again (re-parenting,
+    # docs/PROTOCOL.md "Re-parenting"): with ``lost``, what a follower's links follow from
+    rejoining: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)

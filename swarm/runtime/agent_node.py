@@ -32,7 +32,7 @@ from swarm.core.agent import AgentBatch
 from swarm.core.config import Scenario
 from swarm.core.enums import Engine
 from swarm.core.errors import SwarmError
-from swarm.core.formation import Formation
+from swarm.core.formation import Formation, LinkCache, Links, potential_leaders
 from swarm.core.messages import CommandReport, ObstaclesMsg, RunConfig, StateMsg, TickMsg, WorldPose
 from swarm.core.obstacles import ObstacleSet
 from swarm.wire import codec
@@ -105,14 +105,26 @@ class AgentNode:
             s, f, [self.index], track_staleness=realtime,
             dt_s=period if realtime and abs(period - s.dt_s) > 1e-12 else None)
         self.dt = s.dt_s
-        self.leaders: tuple[int, ...] = tuple(sorted(set(f.leaders[self.index])))
+        own = tuple(sorted(set(f.leaders[self.index])))
+        # re-parenting (docs/PROTOCOL.md, "Re-parenting"): the agent listens to every UAV
+        # that can become its leader, and passes a state on (through its link) only while
+        # the tick's lost and rejoining lists make its sender a leader
+        self.reparent = s.resilience.reparent
+        self.listen: tuple[int, ...] = potential_leaders(f, self.index) if self.reparent else own
+        self._links = LinkCache(f)
+        self._flown: Links = self._links.none  # what the batch flies
+        self._announced: Links = self._links.none  # whose states pass on from this tick
+        self._accept: dict[int, list[list[float]]] = {lid: [[-math.inf, math.inf]] for lid in own}
+        self._held: dict[int, list[tuple[StateMsg, bytes | None, float]]] = {}
+        self.prev_rejoining: frozenset[int] = frozenset()
         self.link: Link = link if link is not None else PassThrough()
         # the bytes the in-process engine would corrupt, for links that may corrupt them
-        self._canonical_payload = any(self.link.corrupts(lid, uav) for lid in self.leaders)
+        # (asked of a link when its first state passes: the layer counts the links it knows)
+        self._canonical: dict[int, bool] = {}
         self.pose: WorldPose | None = None
         self._obstacles: dict[int, ObstaclesMsg] = {}  # by seq: the pose names the one in force
         self.tick: TickMsg | None = None
-        self.rx_seq = dict.fromkeys(self.leaders, -1)  # newest seq received (before the link)
+        self.rx_seq = dict.fromkeys(self.listen, -1)  # newest seq received (before the link)
         self._pending = DelayQueue()
         self.next_seq = 0  # lockstep: the next tick to step
         self.prev_lost: frozenset[int] = frozenset()  # lost in the newest earlier tick
@@ -141,6 +153,48 @@ class AgentNode:
     @property
     def lost(self) -> frozenset[int]:
         return frozenset(self.tick.lost) if self.tick is not None else frozenset()
+
+    @property
+    def rejoining(self) -> frozenset[int]:
+        return frozenset(self.tick.rejoining) if self.tick is not None else frozenset()
+
+    @property
+    def leaders(self) -> tuple[int, ...]:
+        """Ids of the leaders this agent flies by at its next step (sorted): its formation
+        leaders, or those of the links of the previous tick's lost and rejoining lists."""
+        ld = self._links_to_fly().leaders[self.index]
+        return tuple(sorted(set(ld)))
+
+    # ---- re-parenting (docs/PROTOCOL.md, "Re-parenting")
+    def _links_to_fly(self) -> Links:
+        """Links(U(k - 1)): those of the tick before the newest held."""
+        if not self.reparent:
+            return self._flown
+        return self._links.get(self.prev_lost, self.prev_rejoining)
+
+    def _accepted(self, lid: int, seq: int) -> bool:
+        return any(lo <= seq < hi for lo, hi in self._accept.get(lid, ()))
+
+    def _announce(self) -> None:
+        """The newest tick's U(k): from seq k on, the states of its leaders pass the seam;
+        a sender that stops being a leader passes no state of seq k or later."""
+        assert self.tick is not None
+        links = self._links.get(self.lost, self.rejoining)
+        if links is self._announced:
+            return
+        k = self.tick.seq
+        was = set(self._announced.leaders[self.index])
+        now = set(links.leaders[self.index])
+        self._announced = links
+        for lid in was - now:
+            for iv in self._accept.get(lid, ()):
+                if iv[1] > k:
+                    iv[1] = k
+        for lid in sorted(now - was):
+            self._accept.setdefault(lid, []).append([k, math.inf])
+            for msg, payload, at in sorted(self._held.pop(lid, []), key=lambda h: h[0].seq):
+                if msg.seq >= k:
+                    self._transmit(msg, payload, at)
 
     # ---- trust nothing: a message's tick must lie in a window around the newest tick held
     @property
@@ -200,7 +254,10 @@ class AgentNode:
             return False
         if self.tick is not None and msg.seq > self.tick.seq:
             self.prev_lost = frozenset(self.tick.lost)
+            self.prev_rejoining = frozenset(self.tick.rejoining)
         self.tick = msg
+        if self.reparent:
+            self._announce()
         return self.lockstep and not msg.done and msg.seq < self.next_seq
 
     def on_leader_state(self, msg: StateMsg, payload: bytes | None, *, now: float) -> None:
@@ -222,7 +279,20 @@ class AgentNode:
             return
         if msg.seq > self.rx_seq[msg.uav]:
             self.rx_seq[msg.uav] = msg.seq
-        if self._canonical_payload:  # the bytes the in-process engine would corrupt
+        if not self._accepted(msg.uav, msg.seq):  # not (yet) a leader: held for a while
+            held = self._held.setdefault(msg.uav, [])
+            held.append((msg, payload, now))
+            if len(held) > 2 * self.window:
+                del held[0]
+            return
+        self._transmit(msg, payload, now)
+
+    def _transmit(self, msg: StateMsg, payload: bytes | None, now: float) -> None:
+        """A leader's state through the link into the queue of deliveries."""
+        canon = self._canonical.get(msg.uav)
+        if canon is None:
+            canon = self._canonical[msg.uav] = self.link.corrupts(msg.uav, self.uav)
+        if canon:  # the bytes the in-process engine would corrupt
             payload = codec.encode(dataclasses.replace(msg, wall_ns=0))
         for d in self.link.transmit(msg.uav, self.uav, msg, now=now, payload=payload):
             m = usable(d, codec.decode_state)
@@ -290,6 +360,7 @@ class AgentNode:
         assert self.pose is not None and self.tick is not None
         k = self.next_seq
         now = self.pose.t_s
+        self._fly()
         # due by t_k - dt: a state of seq k (due at t_k) waits; the due time alone decides,
         # as in the in-process engine (a corrupted copy may carry any seq)
         self._feed(now, transport_s=self.dt)
@@ -301,8 +372,16 @@ class AgentNode:
         """One control period at the agent's simulated time ``now`` on the newest data."""
         if self.pose is None:
             return None
+        self._fly()
         self._feed(now)
         return self._step(self.pose, now, wall_ns)
+
+    def _fly(self) -> None:
+        """Before a step: the batch flies links(U(k - 1)) (:meth:`AgentBatch.set_links`)."""
+        links = self._links_to_fly()
+        if links is not self._flown:
+            self.batch.set_links(links)
+            self._flown = links
 
     def _step(self, pose: WorldPose, now: float, wall_ns: int) -> Outputs:
         b = self.batch

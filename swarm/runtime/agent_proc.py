@@ -282,7 +282,7 @@ class AgentShell:
             mesh.subscribe(keys.pose(opts.uav), self._on_data, every=every)
             mesh.subscribe(keys.obstacles(opts.uav), self._on_data, every=every)
             mesh.subscribe(keys.tick, self._on_data, every=every)
-            for lid in node.leaders:
+            for lid in node.listen:  # its leaders, and those re-parenting can give it
                 mesh.subscribe_timed(keys.state(lid), self._on_state, rank=self._state_rank(node, lid),
                                      every=node.lockstep)
             if node.s.faults is not None:  # the fault layer: its counters, on request

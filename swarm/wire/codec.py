@@ -37,7 +37,7 @@ from swarm.core.messages import (
     WorldPose,
 )
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3  # 3: tick.rejoining (re-parenting)
 MAX_ITEMS = 4096  # longest list (obstacles, ids, samples) accepted
 UINT_MAX = 2**31 - 1  # every integer field (ids, ticks, counts) at most this
 UINT63_MAX = 2**63 - 1  # the wall clock (ns) at most this
@@ -180,7 +180,8 @@ _SPECS: dict[str, tuple[type, tuple[tuple[str, Check], ...]]] = {
                          ("y_m", _float), ("psi_rad", _float), ("obstacles_seq", _uint))),
     "obstacles": (ObstaclesMsg, (("uav", _uint), ("seq", _uint), ("t_s", _float),
                                  ("obstacles", _obstacles))),
-    "tick": (TickMsg, (("seq", _uint), ("t_s", _float), ("lost", _uints), ("done", _bool))),
+    "tick": (TickMsg, (("seq", _uint), ("t_s", _float), ("lost", _uints), ("done", _bool),
+                       ("rejoining", _uints))),
     "report": (AgentReport, (("uav", _uint), ("steps", _uint), ("deadline_misses", _uint),
                              ("step_p99_ms", _float), ("cpu_s", _float), ("rss_mb", _float),
                              ("rejected", _uint), ("loop_s", _float), ("loop_cpu_s", _float),
