@@ -228,3 +228,99 @@ def test_one_batch_and_batches_of_one_agree_after_set_links():
         b.on_pose(p[i:i + 1], psi[i:i + 1])
         o = b.step(now=0.1)
         assert np.array_equal(o.cmd[0], out.cmd[i]) and np.array_equal(o.target[0], out.target[i])
+
+
+# ---------------------------------------------------------------- acceptance, in-process
+def kill_run(name, uav, *sets, reparent=True):
+    from swarm.engines.inproc import run_inprocess
+
+    return run_inprocess(load_scenario(name, [f"faults.process=[{{uav={uav}, kill_at_s=15.0}}]",
+                                              f"resilience.reparent={str(reparent).lower()}", *sets]))
+
+
+def virtual_root(r, i):
+    """Where the formation's root would be if UAV index i flies its slot, per tick."""
+    f, rec = r.formation, r.recorder
+    c, s = np.cos(rec.psi[:, i]), np.sin(rec.psi[:, i])
+    rel = f.rel_slots[i]
+    return np.stack([rec.x[:, i] - (c * rel[0] - s * rel[1]), rec.y[:, i] - (s * rel[0] + c * rel[1])], -1)
+
+
+def test_v_straight_uav2_killed_uav4_ends_in_its_slot_only_with_reparenting():
+    on, off = kill_run("v-straight", 2), kill_run("v-straight", 2, reparent=False)
+    i4 = on.formation.index(4)
+    assert on.metrics["uav"]["4"]["final_deviation_m"] < 0.5
+    assert off.metrics["uav"]["4"]["final_deviation_m"] > 60.0  # it follows 2, hovering
+    # 4 never strays: it flies by 1 from the tick after the kill, with its slot unchanged
+    t = on.recorder.t
+    assert on.recorder.deviation[t > 16.0, i4].max() < 0.5
+    rp = on.extra["reparenting"]
+    assert rp == [{"t_s": 15.02, "uav": 4, "old": [2], "new": [1], "recovery_s": 0.0}]
+    assert "uav 4: re-parented: leaders [2] -> [1] (unavailable [2])" in [e["text"] for e in on.extra["events"]]
+    assert "reparenting" not in off.extra
+    assert not any("re-parented" in e["text"] for e in off.extra["events"])
+
+
+def test_hex_straight_root_killed_the_six_keep_their_geometry_and_the_path():
+    on, off = kill_run("hex-straight", 1), kill_run("hex-straight", 1, reparent=False)
+    f = on.formation
+    six = [f.index(u) for u in (2, 3, 4, 5, 6, 7)]
+    ref = load_scenario("hex-straight")
+    from swarm.core.trajectory import from_config
+
+    traj = from_config(ref.leader)
+    for r, ok in ((on, True), (off, False)):
+        rec = r.recorder
+        t = rec.t
+        late = t >= 32.0  # the obstacle is passed (3 and 5 avoid it until about 29 s)
+        # relative slot geometry: every pair's offset against the slots' (straight: heading 0)
+        worst = 0.0
+        for a, b in itertools.combinations(six, 2):
+            d = np.stack([rec.x[late, a] - rec.x[late, b], rec.y[late, a] - rec.y[late, b]], -1)
+            worst = max(worst, float(np.abs(d - (f.slots[a] - f.slots[b])).max()))
+        # the mission path: the formation's root point (from 2's slot) on the trajectory
+        want = np.array([traj.reference(float(x)).p for x in t[late]])
+        off_path = float(np.hypot(*(virtual_root(r, f.index(2))[late] - want).T).max())
+        if ok:
+            assert worst < 0.5 and off_path < 0.5, (worst, off_path)
+            assert max(r.metrics["uav"][str(u)]["final_deviation_m"] for u in (2, 3, 4, 5, 6, 7)) < 0.5
+        else:
+            assert off_path > 20.0  # they stay around the lost leader, hovering at 30 m
+    texts = [e["text"] for e in on.extra["events"]]
+    assert texts[1].startswith("uav 2: takes over as the formation's leader")
+    assert {e["uav"] for e in on.extra["reparenting"]} == {2, 3, 4, 5}
+    assert all(e["recovery_s"] is not None for e in on.extra["reparenting"])
+
+
+def test_restarted_uav_gets_its_followers_back_once_converged():
+    from swarm.engines.inproc import run_inprocess
+
+    s = load_scenario("v-straight", ["faults.process=[{uav=2, kill_at_s=15.0, restart_at_s=25.0}]"])
+    r = run_inprocess(s)
+    rp = r.extra["reparenting"]
+    assert [(e["uav"], e["old"], e["new"]) for e in rp] == [(4, [2], [1]), (4, [1], [2])]
+    ev = {e["text"]: e["t_s"] for e in r.extra["events"]}
+    back = ev["uav 2: converged again (within 0.5 m of its slot for 1 s): leads again"]
+    # converged at tick k: tick k + 1 no longer lists 2 rejoining, 4 flies by it from k + 2
+    assert back > 25.0 + 1.0 and rp[1]["t_s"] == round(back + 0.04, 9)
+    i2 = r.formation.index(2)
+    t = r.recorder.t
+    held = (t > back - 1.0 + 1e-9) & (t <= back + 1e-9)
+    assert r.recorder.deviation[held, i2].max() < 0.5  # within 0.5 m for the whole second
+    assert r.metrics["uav"]["4"]["final_deviation_m"] < 0.5
+    assert r.metrics["uav"]["2"]["final_deviation_m"] < 0.5
+
+
+def test_same_seed_same_reparenting():
+    a, b = kill_run("hex-straight", 1, "duration_s=20.0"), kill_run("hex-straight", 1, "duration_s=20.0")
+    assert np.array_equal(a.recorder.x, b.recorder.x) and a.extra == b.extra and a.metrics == b.metrics
+
+
+@pytest.mark.parametrize(("key", "value"), [("reparent", "'yes'"), ("rejoin_m", "0.0"),
+                                            ("rejoin_hold_s", "-1.0"), ("nope", "1")])
+def test_bad_resilience_config_names_the_key(key, value):
+    from swarm.core.errors import ConfigError
+
+    with pytest.raises(ConfigError) as e:
+        load_scenario("v-straight", [f"resilience.{key}={value}"])
+    assert f"resilience.{key}" in str(e.value)
