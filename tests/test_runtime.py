@@ -545,3 +545,108 @@ def test_realtime_process_fault_kill_and_restart(tmp_path: Path, no_orphans: Non
     assert len(restarted) == 1 and 12.0 <= restarted[0]["t_s"] < 16.0
     assert {"faults", "lost_messages", "stale_fraction", "stale_time_s"} <= set(m)
     assert m["uav"]["4"]["final_deviation_m"] < 0.5
+
+
+# ------------------------------------------------------------------ re-parenting (issue 11, part 4)
+def _compare_but_dead(x: np.ndarray, y: np.ndarray, dead_uav: int, t0: float) -> None:
+    """Every column equal to 1e-9, but the dead UAV's target and A after its kill (the
+    in-process engine still steps its batch, the runtime has no agent to ask)."""
+    cols = TIMESERIES_COLUMNS
+    t_col, uav_col = cols.index("t_s"), cols.index("uav")
+    dead = (x[:, t_col] >= t0 - 1e-9) & (x[:, uav_col] == dead_uav)
+    skip = {"target_x_m", "target_y_m", "tracking_error_m", "a_m"}
+    for j, c in enumerate(cols):
+        rows = ~dead if c in skip else np.ones(len(x), dtype=bool)
+        d = np.abs(x[rows, j] - y[rows, j])
+        d = np.where(np.isinf(x[rows, j]) & np.isinf(y[rows, j]), 0.0, d)
+        assert d.max(initial=0.0) <= 1e-9, (c, float(d.max()))
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize(("name", "uav"), [("v-straight", 2), ("hex-straight", 1)])
+def test_lockstep_reparenting_equals_inprocess(name: str, uav: int, tmp_path: Path,
+                                               no_orphans: None) -> None:
+    """[[faults.process]] kills ``uav`` (the hexagon's root) at 15 s: its followers re-parent
+    at the same tick as in the in-process engine and the run is the same to 1e-9 m; 4, which
+    the loss re-parents in both and no obstacle concerns, ends in its slot."""
+    sets = ["duration_s=22", f"faults.process=[{{uav={uav}, kill_at_s=15.0}}]"]
+    ref_r = run_inprocess(load_scenario(name, sets))
+    ref = tmp_path / "inproc.csv"
+    write_timeseries(ref, ref_r)
+    out = tmp_path / "run"
+    res = swarm_run(out, name, "--engine", "lockstep", *[a for s in sets for a in ("--set", s)],
+                    timeout_s=140)
+    assert res.returncode == 0, res.stderr
+    m = metrics(out)
+    assert m["events"] == ref_r.extra["events"]
+    assert m["reparenting"] == ref_r.extra["reparenting"] and m["reparenting"]
+    _compare_but_dead(read_timeseries(ref), read_timeseries(out / "timeseries.csv"), uav, 15.0)
+    assert any(e["uav"] == 4 for e in m["reparenting"])
+    assert m["uav"]["4"]["final_deviation_m"] < 0.5
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize("reparent", [True, False])
+def test_realtime_kill9_reparenting(reparent: bool, tmp_path: Path, watch_factory: Any,
+                                    no_orphans: None) -> None:
+    """Realtime, agent 2 killed with SIGKILL at t = 5 s (its token goes, the world holds it
+    lost): with re-parenting 4 flies by 1 and ends in its slot; without, it follows 2's
+    last state and ends far from it."""
+    out = tmp_path / "run"
+    launcher = start_run(out, "v-straight", "--engine", "realtime", "--set", "duration_s=14",
+                         "--set", f"resilience.reparent={str(reparent).lower()}")
+    try:
+        victim, endpoint, run, key = find_agent(launcher, 2)
+        watch = watch_factory(endpoint, run, key)
+        watch.wait_tick(250)  # t = 5 s
+        os.kill(victim.pid, signal.SIGKILL)
+        stdout, stderr = launcher.communicate(timeout=120)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert launcher.returncode == 0, stderr
+    m = metrics(out)
+    assert [x["uav"] for x in m["lost"]] == [2]
+    t_lost = m["lost"][0]["t_s"]
+    assert 5.0 <= t_lost <= 8.0
+    final4 = m["uav"]["4"]["final_deviation_m"]
+    if reparent:
+        assert [(e["uav"], e["old"], e["new"]) for e in m["reparenting"]] == [(4, [2], [1])]
+        assert t_lost < m["reparenting"][0]["t_s"] <= t_lost + 1.0
+        assert final4 < 0.5, final4
+    else:
+        assert "reparenting" not in m
+        assert final4 > 5.0, final4  # 2 m/s for the seconds since the loss
+
+
+@pytest.mark.timeout(150)
+def test_realtime_kill9_of_the_root_hands_the_lead_to_2(tmp_path: Path, watch_factory: Any,
+                                                          no_orphans: None) -> None:
+    """Realtime hexagon, the root's agent SIGKILLed at t = 5 s: 2 takes over the trajectory,
+    3, 4 and 5 fly by it, and the six end in their slots, on the mission path."""
+    out = tmp_path / "run"
+    launcher = start_run(out, "hex-straight", "--engine", "realtime", "--set", "duration_s=14",
+                         "--set", "obstacle=[]")
+    try:
+        victim, endpoint, run, key = find_agent(launcher, 1)
+        watch = watch_factory(endpoint, run, key)
+        watch.wait_tick(250)
+        os.kill(victim.pid, signal.SIGKILL)
+        stdout, stderr = launcher.communicate(timeout=120)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    assert launcher.returncode == 0, stderr
+    m = metrics(out)
+    assert [x["uav"] for x in m["lost"]] == [1]
+    assert {(e["uav"], tuple(e["new"])) for e in m["reparenting"]} == {(2, ()), (3, (2,)), (4, (2,)),
+                                                                        (5, (2,))}
+    assert max(m["uav"][str(u)]["final_deviation_m"] for u in (2, 3, 4, 5, 6, 7)) < 0.5
+    rows = read_timeseries(out / "timeseries.csv")
+    cols = TIMESERIES_COLUMNS
+    last = rows[rows[:, cols.index("t_s")] == rows[:, cols.index("t_s")].max()]
+    two = last[last[:, cols.index("uav")] == 2][0]
+    # on the path: the trajectory's point (2 m/s along x from 0) moved by 2's slot (5, 8.66)
+    t_end = two[cols.index("t_s")]
+    assert abs(two[cols.index("x_m")] - (2.0 * t_end + 5.0)) < 0.5
+    assert abs(two[cols.index("y_m")] - 8.660254037844386) < 0.5
