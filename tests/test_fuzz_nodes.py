@@ -68,7 +68,8 @@ def fields(kind: str, uav: Any = None) -> st.SearchStrategy[dict[str, Any]]:
                       "ids": st.lists(ids, max_size=5, unique=True).map(sorted),
                       "pos": st.lists(floats, min_size=10, max_size=10),
                       "vel": st.lists(floats, min_size=10, max_size=10)},
-        "tick": {"seq": seq, "t_s": floats, "lost": st.lists(ids, max_size=4), "done": st.booleans()},
+        "tick": {"seq": seq, "t_s": floats, "lost": st.lists(ids, max_size=4), "done": st.booleans(),
+                 "rejoining": st.lists(ids, max_size=4)},
         "report": {"uav": u, "steps": uints, "deadline_misses": uints, "step_p99_ms": floats, "cpu_s": floats,
                    "rss_mb": floats, "rejected": uints, "loop_s": floats, "loop_cpu_s": floats,
                    "latency_us": st.lists(floats, max_size=4), "rx_latency_us": st.lists(floats, max_size=4),
@@ -167,7 +168,8 @@ def test_agent_takes_any_accepted_message(engine: Engine, uav: int, safety: bool
     now = 0.0
     # tick 0 with a fuzzed pose, obstacle set and neighbours of its own: the batch steps on them
     zero = {"seq": 0, "t_s": 0.0}
-    preamble = [("tick", {**zero, "lost": [], "done": False}), ("obstacles", {**first[1], **zero, "uav": uav}),
+    preamble = [("tick", {**zero, "lost": [], "done": False, "rejoining": []}),
+                ("obstacles", {**first[1], **zero, "uav": uav}),
                 ("neighbors", {**keep_ids(first[2], lambda u: u in IDS), **zero}),
                 ("pose", {**first[0], **zero, "uav": uav, "obstacles_seq": 0})]
     for kind, d in [*preamble, *msgs]:

@@ -39,7 +39,7 @@ from swarm.core.messages import (
 )
 from swarm.core.obstacles import MAX_PATH_POINTS, MAX_VERTICES, path_problem, polygon_problem
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4  # 3: neighbors, cmd.safety; 4: obstacle motion, tick.rejoining
 MAX_ITEMS = 4096  # longest list (obstacles, ids, samples) accepted
 UINT_MAX = 2**31 - 1  # every integer field (ids, ticks, counts) at most this
 UINT63_MAX = 2**63 - 1  # the wall clock (ns) at most this
@@ -224,7 +224,8 @@ _SPECS: dict[str, tuple[type, tuple[tuple[str, Check], ...]]] = {
                                  ("obstacles", _obstacles))),
     "neighbors": (NeighborsMsg, (("uav", _uint), ("seq", _uint), ("t_s", _float),
                                  ("ids", _uints), ("pos", _floats), ("vel", _floats))),
-    "tick": (TickMsg, (("seq", _uint), ("t_s", _float), ("lost", _uints), ("done", _bool))),
+    "tick": (TickMsg, (("seq", _uint), ("t_s", _float), ("lost", _uints), ("done", _bool),
+                       ("rejoining", _uints))),
     "report": (AgentReport, (("uav", _uint), ("steps", _uint), ("deadline_misses", _uint),
                              ("step_p99_ms", _float), ("cpu_s", _float), ("rss_mb", _float),
                              ("rejected", _uint), ("loop_s", _float), ("loop_cpu_s", _float),
