@@ -246,6 +246,9 @@ def test_core_lost_uav_world_gone_and_done(tmp_path: Path, short_run: RunResult)
     assert core.lost == {}
     core.on_data(keys.tick, codec.encode(TickMsg(10, 0.2, (4,))))
     assert core.lost == {4: 0.2}
+    # re-parenting: 4's followers are drawn (and their message ages taken) by 4's leaders
+    followers_of_4 = [u for u in r.formation.ids if 4 in r.formation.leaders[r.formation.index(u)]]
+    assert followers_of_4 and all(4 not in core.leaders[u] for u in followers_of_4)
     # a state of a lost UAV is ignored; the formation goes on without it
     before = core.summary()["formations_logged"]
     for key, payload in step_messages(keys, r, 10)[1:]:
@@ -264,6 +267,9 @@ def test_core_lost_uav_world_gone_and_done(tmp_path: Path, short_run: RunResult)
     assert text == [["uav 4 lost"]] and t[0] == pytest.approx(0.2)
     _, labels = column(path, "/world/uav/4", "Points2D:labels")
     assert labels[-1] == ["4 lost"]
+    _, links = column(path, "/world/links", "LineStrips2D:labels")
+    assert any(lb.startswith("4 -> ") for lb in links[0])
+    assert not any(lb.startswith("4 -> ") for lb in links[-1])
 
 
 def test_world_gone_ends_the_core(tmp_path: Path, short_run: RunResult) -> None:

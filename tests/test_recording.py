@@ -276,3 +276,22 @@ def test_a_moving_obstacle_is_logged_where_it_is(tmp_path: Path) -> None:
         np.testing.assert_allclose(ring[:-1], want, atol=1e-4)  # float32 on the wire
     ch = chunks(path)
     assert all(c.is_static for c in ch["/world/obstacles/0/track"])
+
+
+def test_links_follow_the_reparenting(tmp_path: Path) -> None:
+    """v-straight with UAV 2 killed at 15 s: from the tick it is re-parented, 4 is drawn
+    linked to 2's leader 1 (the flown links, as in metrics.json's reparenting)."""
+    r = run_inprocess(load_scenario("v-straight", ["duration_s=16.0",
+                                                   "faults.process=[{uav=2, kill_at_s=15.0}]"]))
+    [e] = [e for e in r.extra["reparenting"] if e["uav"] == 4]
+    path = write_recording(tmp_path / "r.rrd", r, recording_id="rp")
+    t, labels = column(path, LINKS, "LineStrips2D:labels")
+    assert labels[0] == ["1 -> 2", "1 -> 3", "2 -> 4", "3 -> 5"] and t[0] == 0.0
+    assert labels[-1] == ["1 -> 2", "1 -> 3", "1 -> 4", "3 -> 5"]
+    assert t[-1] == pytest.approx(e["t_s"])
+    ts, strips = column(path, LINKS, "LineStrips2D:strips")
+    assert len(ts) == r.recorder.n_ticks  # one row of strips per tick, across the change
+    k = int(np.searchsorted(r.recorder.t, e["t_s"] - 1e-9))
+    i1, i4 = r.formation.index(1), r.formation.index(4)
+    np.testing.assert_allclose(strips[k][2], [[r.recorder.x[k, i1], r.recorder.y[k, i1]],
+                                              [r.recorder.x[k, i4], r.recorder.y[k, i4]]])

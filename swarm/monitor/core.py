@@ -15,7 +15,7 @@ import rerun.blueprint as rrb
 from swarm.core import trajectory as traj
 from swarm.core.config import Scenario
 from swarm.core.errors import DecodeError
-from swarm.core.formation import Formation
+from swarm.core.formation import Formation, reparent_links
 from swarm.core.messages import CommandReport, RunConfig, StateMsg, TickMsg
 from swarm.output.rerun_log import FormationState, LiveLogger, map_bounds, obstacle_set
 from swarm.wire import codec
@@ -84,6 +84,7 @@ class MonitorCore:
         self.received = dict.fromkeys(RECEIVE_KINDS, 0)
         self.rejected = dict.fromkeys(REJECT_KINDS, 0)
         self.lost: dict[int, float] = {}
+        self._unavailable: tuple[frozenset[int], frozenset[int]] = (frozenset(), frozenset())
         self.up: set[int] = set()
         self.gone: set[int] = set()  # UAVs whose liveliness token went away
         self.world_alive: bool | None = None  # None until the first liveliness news
@@ -214,6 +215,14 @@ class MonitorCore:
 
     def _on_tick(self, msg: TickMsg) -> None:
         self.t_s = max(self.t_s, msg.t_s)
+        unavailable = (frozenset(msg.lost), frozenset(msg.rejoining))
+        if unavailable != self._unavailable and self.setup.scenario.resilience.reparent:
+            # the links every agent flies from the next tick (docs/PROTOCOL.md "Re-parenting")
+            self._unavailable = unavailable
+            ids = set(self.ids)
+            links = reparent_links(self.setup.formation, unavailable[0] & ids, unavailable[1] & ids)
+            self.live.set_links(links.pairs, links.root)
+            self.leaders = {uid: tuple(sorted(links.leaders[i])) for i, uid in enumerate(self.ids)}
         for uid in msg.lost:
             if uid in self.index and uid not in self.lost:
                 self._lose(uid, msg.t_s)

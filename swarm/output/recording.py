@@ -36,6 +36,8 @@ from swarm.output.rerun_log import (
     blueprint,
     heading_path,
     link_class,
+    link_labels,
+    links_as_flown,
     log_moving_obstacles,
     log_static,
     map_bounds,
@@ -178,24 +180,32 @@ def _changes(series: np.ndarray) -> np.ndarray:
 
 def _log_links(rec: rr.RecordingStream, r: RunResult, style: Style, t: np.ndarray,
                age: np.ndarray) -> None:
-    pairs = list(r.formation.links)
-    if not pairs:
-        return
+    """The links as flown: the formation's, then each re-parenting's (links_as_flown),
+    one strip per link and tick, coloured by the follower's newest leader-message age."""
     data = r.recorder
-    K, L = data.n_ticks, len(pairs)
-    lead = np.array([a for a, _ in pairs])
-    fol = np.array([b for _, b in pairs])
+    K = data.n_ticks
     p = np.stack([data.x, data.y], axis=-1)  # (K, N, 2)
-    strips = np.stack([p[:, lead], p[:, fol]], axis=2).reshape(K * L, 2, 2)
-    every = rr.TimeColumn(TIMELINE, duration=t)
-    cols = rr.LineStrips2D.columns(strips=strips).partition(np.full(K, L))
-    rec.send_columns(LINKS, [every], cols)
-    # colour by the follower's newest leader-message age, logged when any link changes class
-    cls = link_class(age[:, fol], style)
-    rows = np.concatenate([[0], np.flatnonzero((cls[1:] != cls[:-1]).any(axis=1)) + 1])
-    colours = np.array(LINK_RGBA, dtype=np.uint32)[cls[rows]].ravel()
-    rec.send_columns(LINKS, [rr.TimeColumn(TIMELINE, duration=t[rows])],
-                     rr.LineStrips2D.columns(colors=colours).partition(np.full(rows.size, L)))
+    segments = links_as_flown(r.formation, r.extra.get("reparenting", []))
+    starts = [int(np.searchsorted(t, ts - 1e-9)) for ts, _ in segments] + [K]
+    for (_, pairs), k0, k1 in zip(segments, starts, starts[1:], strict=False):
+        if k1 <= k0 or not pairs:
+            continue
+        L = len(pairs)
+        lead = np.array([a for a, _ in pairs])
+        fol = np.array([b for _, b in pairs])
+        strips = np.stack([p[k0:k1, lead], p[k0:k1, fol]], axis=2).reshape((k1 - k0) * L, 2, 2)
+        seg_t = t[k0:k1]
+        rec.send_columns(LINKS, [rr.TimeColumn(TIMELINE, duration=seg_t)],
+                         rr.LineStrips2D.columns(strips=strips).partition(np.full(k1 - k0, L)))
+        rec.send_columns(LINKS, [rr.TimeColumn(TIMELINE, duration=seg_t[:1])],
+                         rr.LineStrips2D.columns(labels=link_labels(r.formation, pairs))
+                         .partition([L]))
+        # colour: logged at the segment's start and when any link changes class
+        cls = link_class(age[k0:k1, fol], style)
+        rows = np.concatenate([[0], np.flatnonzero((cls[1:] != cls[:-1]).any(axis=1)) + 1])
+        colours = np.array(LINK_RGBA, dtype=np.uint32)[cls[rows]].ravel()
+        rec.send_columns(LINKS, [rr.TimeColumn(TIMELINE, duration=seg_t[rows])],
+                         rr.LineStrips2D.columns(colors=colours).partition(np.full(rows.size, L)))
 
 
 def _log_events(rec: rr.RecordingStream, r: RunResult, t: np.ndarray) -> None:

@@ -31,7 +31,7 @@ from swarm.core.formation import Formation
 from swarm.core.geometry import Array
 from swarm.core.messages import StateMsg
 from swarm.core.obstacles import ObstacleMotion, ObstacleSet
-from world.recorder import nominal_slots
+from world.recorder import nominal_slots, root_frame
 
 APP_ID = "bearing-swarm"
 TIMELINE = "sim_time"
@@ -370,10 +370,38 @@ def log_static(rec: rr.RecordingStream, f: Formation,
     rec.log(VIRTUAL_LEADERS, rr.Points2D.from_fields(
         radii=0.35, colors=VIRTUAL_LEADER_RGBA, labels=list(layout.names), show_labels=False,
         draw_order=25.0), static=True)
-    pairs = list(f.links)
-    rec.log(LINKS, rr.LineStrips2D.from_fields(
-        radii=0.08, labels=[f"{f.ids[a]} -> {f.ids[b]}" for a, b in pairs], show_labels=False,
-        draw_order=15.0), static=True)
+    # the links' labels are logged over time with their strips: re-parenting changes them
+    rec.log(LINKS, rr.LineStrips2D.from_fields(radii=0.08, show_labels=False, draw_order=15.0),
+            static=True)
+
+
+def link_labels(f: Formation, pairs: Sequence[tuple[int, int]]) -> list[str]:
+    """``"<leader> -> <follower>"`` ids of ``(leader, follower)`` index pairs."""
+    return [f"{f.ids[a]} -> {f.ids[b]}" for a, b in pairs]
+
+
+def links_as_flown(f: Formation, log: Sequence[dict[str, Any]]
+                   ) -> list[tuple[float, list[tuple[int, int]]]]:
+    """The links over a run: ``(t_s, pairs)`` from t = 0 (the formation's) and at every
+    time of the run's re-parenting log (``reparenting`` in metrics.json, docs/ALGORITHM.md
+    §15: each entry a UAV's new leaders, ids); pairs as :attr:`Formation.links`."""
+    index = {uid: i for i, uid in enumerate(f.ids)}
+    leaders: list[list[int]] = [[] for _ in range(f.n)]
+    for a, b in f.links:
+        leaders[b].append(a)
+
+    def pairs() -> list[tuple[int, int]]:
+        return [(a, i) for i in range(f.n) for a in leaders[i]]
+
+    out = [(0.0, pairs())]
+    for e in sorted(log, key=lambda e: float(e["t_s"])):
+        leaders[index[int(e["uav"])]] = [index[int(u)] for u in e["new"]]
+        t = float(e["t_s"])
+        if out[-1][0] == t:
+            out[-1] = (t, pairs())
+        else:
+            out.append((t, pairs()))
+    return out
 
 
 def blueprint(bounds: rrb.VisualBounds2D | None = None) -> rrb.Blueprint:
@@ -434,7 +462,9 @@ class LiveLogger:
         self._trail: list[deque[tuple[float, float, float]]] = [deque() for _ in range(n)]
         self._layout = virtual_leader_layout(formation)
         self._pairs = list(formation.links)
+        self._root = formation.root  # the acting root (re-parenting: set_links)
         self._link_class: np.ndarray | None = None
+        self._labels_due = True  # the links' labels go with the next strips logged
         self._motion = obstacle_motion(obstacles)
         self._moving = moving_obstacles(self._motion)
         self._obstacles_t = -math.inf  # sim time of the moving obstacles last logged
@@ -483,6 +513,15 @@ class LiveLogger:
         """:meth:`log_state` from a decoded state message."""
         self.log_state(msg.uav, msg.t_s, msg.x_m, msg.y_m, msg.psi_rad, msg.mode, msg.a_m, age_s)
 
+    def set_links(self, pairs: Sequence[tuple[int, int]], root: int) -> None:
+        """The links flown from now on and the acting root (index) whose state places the
+        slots (re-parenting, docs/ALGORITHM.md §15); drawn from the next formation logged."""
+        pairs = [(int(a), int(b)) for a, b in pairs]
+        if pairs != self._pairs or root != self._root:
+            self._pairs, self._root = pairs, int(root)
+            self._link_class = None
+            self._labels_due = True
+
     def log_formation(self, t_s: float, at: FormationState | None = None) -> None:
         """Slots, targets, virtual leaders, links and deviations from the states ``at`` one
         instant (default: the newest state logged of each UAV)."""
@@ -495,11 +534,12 @@ class LiveLogger:
             at = FormationState(self._x, self._y, self._psi, self._age, self._target)
         x, y, psi, age, target = at
         known = np.isfinite(x)
-        if not known[f.root]:
+        r = self._root
+        if not known[r]:
             return
         self._time(t_s)
-        p_root = np.array([x[f.root], y[f.root]])
-        slots = nominal_slots(p_root, float(psi[f.root]), f.rel_slots)
+        p = np.stack([x, y], axis=-1)
+        slots = nominal_slots(*root_frame(f, r, p, psi), f.rel_slots)
         rec.log(SLOTS, rr.Points2D(slots))
         for i in np.flatnonzero(known):
             dev = math.hypot(x[i] - slots[i, 0], y[i] - slots[i, 1])
@@ -513,7 +553,13 @@ class LiveLogger:
         if self._pairs:
             strips = [[(x[a], y[a]), (x[b], y[b])] for a, b in self._pairs]
             cls = link_class(np.array([age[b] for _, b in self._pairs]), self.style)
-            if self._link_class is None or not np.array_equal(cls, self._link_class):
+            if self._labels_due:
+                self._labels_due = False
+                self._link_class = cls
+                colours = np.array(LINK_RGBA, dtype=np.uint32)[cls]
+                rec.log(LINKS, rr.LineStrips2D(strips, colors=colours,
+                                               labels=link_labels(f, self._pairs)))
+            elif self._link_class is None or not np.array_equal(cls, self._link_class):
                 self._link_class = cls
                 colours = np.array(LINK_RGBA, dtype=np.uint32)[cls]
                 rec.log(LINKS, rr.LineStrips2D(strips, colors=colours))
