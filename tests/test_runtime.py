@@ -23,6 +23,7 @@ from conftest import child_env, descendants, stop, swarm_cmd
 from timeseries_util import assert_same_timeseries, read_timeseries
 
 from swarm.core.config import load_scenario
+from swarm.core.formation import potential_leaders
 from swarm.core.messages import CommandReport, StateMsg
 from swarm.engines.inproc import run_inprocess
 from swarm.output.rundir import TIMESERIES_COLUMNS, write_timeseries
@@ -270,15 +271,20 @@ def test_rogue_publisher_is_dropped_and_counted(tmp_path: Path, watch_factory: A
     assert rej["unknown"] == 1
     assert m["lost"] == []
     # the run says what it saw: degraded (exit 0), by the rejected messages only
-    total = sent["state"] + sent["cmd"] + 1 + 4 * len(rogue_payloads(1, "state"))
+    # every agent listens to the states of each UAV that can become its leader (its
+    # ancestors and layer 1: re-parenting, docs/ALGORITHM.md §15) and rejects the bad ones
+    f = load_scenario("v-straight").flight_formation
+    listens = {u: set(potential_leaders(f, f.index(u))) for u in f.ids}
+    per = len(rogue_payloads(1, "state"))
+    heard = {u: per * len(listens[u] & {1, 2, 3}) for u in f.ids}
+    assert heard == {1: 0, 2: 2 * per, 3: 2 * per, 4: 3 * per, 5: 3 * per}
+    total = sent["state"] + sent["cmd"] + 1 + sum(heard.values())
     assert m["verdict"] == {"status": "degraded",
                             "reasons": [f"{total} messages rejected as invalid (bound 0)"]}, m["verdict"]
     assert_v_straight_acceptance(m)
-    # and the agents dropped the bad states of their leaders (2 follows 1, 4 follows 2, ...)
+    # and the agents dropped the bad states of the UAVs they listen to
     agents = m["runtime"]["agents"]
-    per = len(rogue_payloads(1, "state"))
-    assert agents["2"]["rejected"] == per and agents["3"]["rejected"] == per
-    assert agents["4"]["rejected"] == per and agents["5"]["rejected"] == per
+    assert {int(u): a["rejected"] for u, a in agents.items()} == heard
     # lockstep is still exact
     ref, _ = inprocess_timeseries(tmp_path, "v-straight", [])
     assert_same_timeseries(ref, out / "timeseries.csv")

@@ -1,4 +1,4 @@
-"""The safety filter (issue 11, part 2; docs/ALGORITHM.md §11): the QP against hand-computed
+"""The safety filter (issue 11, part 2; docs/ALGORITHM.md §14): the QP against hand-computed
 solutions, neighbour sensing against brute force, the acceptance over the paper's
 scenarios from a take-off cluster, and the same commands in every engine."""
 
@@ -16,7 +16,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from timeseries_util import assert_same_timeseries
 
-from swarm.core.agent.safety import FALLBACK, FILTERED, NOMINAL, Neighbors, SafetyFilter, SafetyParams
+from swarm.core.agent.safety import (
+    FALLBACK,
+    FILTERED,
+    NOMINAL,
+    Neighbors,
+    SafetyFilter,
+    SafetyParams,
+    obstacle_gradient,
+)
 from swarm.core.config import load_scenario
 from swarm.core.obstacles import ObstacleSet
 from swarm.engines.inproc import run_inprocess
@@ -58,6 +66,39 @@ def test_head_on_pair_is_slowed_to_the_barrier() -> None:
     assert cmd[0] == pytest.approx(8.0 / 3.0, abs=1e-6)
     assert cmd[1] < -1.0  # turned to the right of the normal (-y for a neighbour ahead)
     assert cmd[2] == 0.5  # the heading rate is the law's
+
+
+SHAPES = [
+    {"shape": "circle", "center": [2.0, -1.0], "radius_m": 3.0},
+    {"shape": "rect", "center": [-4.0, 5.0], "size": [6.0, 2.0], "angle_rad": 0.7},
+    {"shape": "polygon", "center": [6.0, 6.0], "angle_rad": -0.4,
+     "vertices": [[-3.0, -2.0], [2.0, -3.0], [4.0, 1.0], [0.0, 3.5], [-3.5, 1.0]]},
+]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(-20, 20), st.floats(-20, 20)), min_size=1, max_size=8))
+def test_obstacle_gradient_components_are_at_most_one(pts: list[tuple[float, float]]) -> None:
+    """What the filter's screen of far obstacles rests on (it skips the gradient while
+    gamma_o (c - d_safe) >= |w_x| + |w_y|): every component of the central-difference
+    gradient of a clearance, inside the obstacles, on their edges and corners included, is
+    at most 1 in magnitude (to the 1e-6 the screen allows)."""
+    obs = ObstacleSet.from_dicts(SHAPES)
+    g = obstacle_gradient(obs, np.array(pts, dtype=float))
+    assert np.all(np.abs(g) <= 1.0 + 1e-6)
+
+
+def test_far_obstacles_need_no_gradient_and_change_nothing() -> None:
+    """Members far from every obstacle keep the law's command bit for bit, and one near
+    is filtered as if alone (the screen drops the far members, not the near one)."""
+    obs = ObstacleSet.from_dicts([{"shape": "circle", "center": [5.0, 0.0], "radius_m": 1.0}])
+    f = SafetyFilter(3, P)
+    p = np.array([[0.0, 0.0], [0.0, 60.0], [80.0, -40.0]])
+    u = np.array([[8.0, 0.0, 0.0], [8.0, 1.0, 0.2], [-3.0, 4.0, 0.0]])
+    law = u.copy()
+    st_ = f.apply(p, np.zeros(3), u, Neighbors.empty(), obs, None)
+    assert st_.tolist() == [FILTERED, NOMINAL, NOMINAL]
+    assert np.array_equal(u[1:], law[1:]) and u[0, 0] == pytest.approx(4.0, abs=1e-5)
 
 
 def test_body_frame_rotation_of_the_constraint() -> None:

@@ -93,16 +93,15 @@ def _obstacle_velocity(obs: ObstacleSet) -> Array:
     return np.zeros((obs.m, 2)) if v is None else np.asarray(v, dtype=float).reshape(obs.m, 2)
 
 
-def obstacle_barrier(obs: ObstacleSet, p: Array) -> tuple[Array, Array]:
-    """Clearance (k, M) of points p (k, 2) and its gradient (k, M, 2) by central
-    differences (any shape :meth:`ObstacleSet.clearance` knows)."""
-    c = obs.clearance(p)
+def obstacle_gradient(obs: ObstacleSet, p: Array) -> Array:
+    """Gradient (k, M, 2) of the clearance of points p (k, 2) by central differences
+    (any shape :meth:`ObstacleSet.clearance` knows)."""
     k = p.shape[0]
     step = np.array([[GRAD_STEP_M, 0.0], [0.0, GRAD_STEP_M]])
     g = np.empty((k, obs.m, 2))
     for a in range(2):
         g[..., a] = (obs.clearance(p + step[a]) - obs.clearance(p - step[a])) / (2.0 * GRAD_STEP_M)
-    return c, g
+    return g
 
 
 class SafetyFilter:
@@ -117,6 +116,7 @@ class SafetyFilter:
         self.fallbacks = 0  # of which infeasible: the slack QP's command was used
         self._settings = clarabel.DefaultSettings()
         self._settings.verbose = False
+        self._g: dict[int, sparse.csc_matrix] = {}  # m -> the QP's constraint matrix (pattern fixed)
 
     def apply(self, p: Array, psi: Array, u: Array, nb: Neighbors, obs: ObstacleSet,
               sensed: np.ndarray | None) -> np.ndarray:
@@ -145,14 +145,28 @@ class SafetyFilter:
         oa = ob = orows = omask = None
         if obs.m and (sensed is None or np.count_nonzero(sensed)):
             orows = np.arange(n) if sensed is None else np.flatnonzero(sensed.any(axis=1))
-            cl, g = obstacle_barrier(obs, p[orows])
+            cl = obs.clearance(p[orows])
             vo = _obstacle_velocity(obs)
-            ob = (g[..., 0] * vo[:, 0] + g[..., 1] * vo[:, 1]
-                  - P.gamma_obstacle * (cl - P.d_safe_m))
-            lhs = g[..., 0] * vw[orows, 0][:, None] + g[..., 1] * vw[orows, 1][:, None]
             omask = np.ones(cl.shape, dtype=bool) if sensed is None else sensed[orows]
-            need[orows[((lhs < ob) & omask).any(axis=1)]] = True
-            oa = g
+            # a constraint n . (v_i - v_o) >= -gamma_o (c - d_safe) holds whatever the
+            # gradient n (|n_x|, |n_y| <= 1) while gamma_o (c - d_safe) >= |w_x| + |w_y|,
+            # w = v_i - v_o (with a margin for the rounding of the central differences):
+            # the gradient (four more clearances) only for the members with an obstacle
+            # nearer than that
+            w = vw[orows][:, None, :] - vo[None, :, :]
+            reach = np.abs(w).sum(axis=2) * (1.0 + 1e-6) + 1e-9
+            near = omask & (P.gamma_obstacle * (cl - P.d_safe_m) < reach)
+            keep = near.any(axis=1)
+            if np.count_nonzero(keep):
+                orows, cl, omask = orows[keep], cl[keep], omask[keep]
+                g = obstacle_gradient(obs, p[orows])
+                ob = (g[..., 0] * vo[:, 0] + g[..., 1] * vo[:, 1]
+                      - P.gamma_obstacle * (cl - P.d_safe_m))
+                lhs = g[..., 0] * vw[orows, 0][:, None] + g[..., 1] * vw[orows, 1][:, None]
+                need[orows[((lhs < ob) & omask).any(axis=1)]] = True
+                oa = g
+            else:
+                orows = None
         if not np.count_nonzero(need):
             return status
         # one small QP per member that needs it, from its own rows only (nb.row is sorted:
@@ -207,14 +221,31 @@ class SafetyFilter:
                 x, st = self._qp(u_nom + lost * tangent, A, b, count=False)
         return x, st
 
+    def _constraints(self, A: Array) -> sparse.csc_matrix:
+        """G = [-A; I; -I] (A x >= b and the box as G x <= h) in CSC form, written into a
+        matrix kept per row count (its pattern: A dense, the box's two unit entries per
+        column): scipy's conversion of a dense array costs more than the solve."""
+        m = A.shape[0]
+        g = self._g.get(m)
+        if g is None:
+            rows = np.arange(m)
+            indices = np.concatenate([rows, [m, m + 2], rows, [m + 1, m + 3]])
+            indptr = np.array([0, m + 2, 2 * m + 4])
+            g = sparse.csc_matrix((np.zeros(2 * m + 4), indices, indptr), shape=(m + 4, 2))
+            g.data[m:m + 2] = (1.0, -1.0)
+            g.data[2 * m + 2:] = (1.0, -1.0)
+            self._g[m] = g
+        g.data[:m] = -A[:, 0]
+        g.data[m + 2:2 * m + 2] = -A[:, 1]
+        return g
+
     def _qp(self, u_nom: Array, A: Array, b: Array, count: bool = True
             ) -> tuple[tuple[float, float], int]:
         if count:
             self.solves += 1
         m = A.shape[0]
-        G = np.vstack([-A, _EYE2, -_EYE2])
         h = np.concatenate([-b, self.hi, -self.lo])
-        r = clarabel.DefaultSolver(_P2, -u_nom, sparse.csc_matrix(G), h,
+        r = clarabel.DefaultSolver(_P2, -u_nom, self._constraints(A), h,
                                    [clarabel.NonnegativeConeT(m + 4)], self._settings).solve()
         if r.status == clarabel.SolverStatus.Solved:
             x = np.clip(np.array(r.x), self.lo, self.hi)
