@@ -11,6 +11,8 @@ from its own layer or below (function-local imports included), and no import cyc
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -97,3 +99,15 @@ def test_no_import_cycles() -> None:
 def test_the_map_covers_the_tree() -> None:
     assert len(MODULES) > 40
     assert {layer(m) for m in MODULES} == {0, 1, 2, 3, 4}
+
+
+@pytest.mark.parametrize("mod", ["swarm.cli", "swarm.runtime.agent_proc", "world.node",
+                                 "swarm.runtime.router"])
+def test_processes_that_do_not_filter_do_not_load_the_solvers(mod: str) -> None:
+    """Clarabel and scipy (about 30 MiB of RSS per process) are imported when a safety
+    filter or a large neighbour sensor is made, not by importing a process's module: a
+    paper scenario's agents, its world and the router do not carry them."""
+    code = f"import sys, {mod}; print(sorted(m for m in ('scipy', 'clarabel') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == "[]", out.stdout

@@ -101,6 +101,50 @@ def test_far_obstacles_need_no_gradient_and_change_nothing() -> None:
     assert np.array_equal(u[1:], law[1:]) and u[0, 0] == pytest.approx(4.0, abs=1e-5)
 
 
+def qp_by_enumeration(u: np.ndarray, A: np.ndarray, b: np.ndarray, lo: tuple[float, float],
+                      hi: tuple[float, float]) -> np.ndarray | None:
+    """The reference for a QP in two variables: min |x - u|^2 over A x >= b and the box is
+    attained at u, at a projection onto one constraint's line or at the crossing of two
+    lines; the closest feasible candidate (None: infeasible)."""
+    G = np.vstack([A, np.eye(2), -np.eye(2)])
+    h = np.concatenate([b, lo, -np.array(hi)])
+    cands = [u]
+    for j in range(len(G)):
+        cands.append(u + (h[j] - G[j] @ u) / (G[j] @ G[j]) * G[j])
+        for k in range(j + 1, len(G)):
+            M = np.array([G[j], G[k]])
+            if abs(np.linalg.det(M)) > 1e-12:
+                cands.append(np.linalg.solve(M, [h[j], h[k]]))
+    ok = [x for x in cands if np.all(G @ x - h >= -1e-9)]
+    return min(ok, key=lambda x: float((x - u) @ (x - u))) if ok else None
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.tuples(st.floats(-6, 10), st.floats(-6, 6)),
+       st.lists(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-8, 8)), min_size=1, max_size=4))
+def test_qp_is_the_optimum_closed_form_or_clarabel(u: tuple[float, float],
+                                                   rows: list[tuple[float, float, float]]) -> None:
+    """The filter's QP (the closed form of one constraint when it applies, Clarabel
+    otherwise) against the enumeration of the candidates of a 2-variable QP, where the
+    law's command violates a constraint (where the filter solves)."""
+    A = np.array([[r[0], r[1]] for r in rows])
+    b = np.array([r[2] for r in rows])
+    un = np.array(u)
+    if np.any(np.hypot(A[:, 0], A[:, 1]) < 0.1) or np.max(b - A @ un) < 1e-3:
+        return  # the filter solves only where the law's command violates a constraint
+    ref = qp_by_enumeration(un, A, b, P.lo, P.hi)
+    f = SafetyFilter(1, P)
+    x, st_ = f._qp(un, A, b)
+    if ref is None:
+        assert st_ == FALLBACK
+        return
+    assert st_ == FILTERED
+    np.testing.assert_allclose(x, ref, atol=1e-4)  # an interior-point solver's accuracy
+    one = f._one_constraint(un, A, b)
+    if one is not None:  # the closed form is exact
+        np.testing.assert_allclose(one, ref, atol=1e-9)
+
+
 def test_body_frame_rotation_of_the_constraint() -> None:
     """Same geometry with the UAV heading +y (psi = pi/2) and the neighbour 3 m north: the
     body x axis points at it, so the same bound lands on vx."""

@@ -13,7 +13,6 @@ is the same whatever the rebuild times (the candidates always hold every pair in
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from swarm.core.geometry import Array
 
@@ -44,6 +43,8 @@ class NeighborSensor:
             moved2 = float((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]).max()) if self.n else 0.0
             if moved2 * 4.0 <= self.skin_m * self.skin_m:
                 return self._cand
+        from scipy.spatial import cKDTree  # imported here: only with the filter on, above SMALL_N
+
         self._cand = cKDTree(p).query_pairs(self.range_m + self.skin_m, output_type="ndarray")
         self._built_at = p.copy()
         self.rebuilds += 1

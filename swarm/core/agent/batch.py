@@ -330,7 +330,8 @@ class AgentBatch:
         safety = None
         if self.safety is not None:  # beyond the paper: the CBF-QP filter on (vx, vy)
             av = self.avoidance
-            safety = self.safety.apply(self.p, self.psi, u, self.neighbors, av.obstacles, av.sensed)
+            safety = self.safety.apply(self.p, self.psi, u, self.neighbors, av.obstacles, av.sensed,
+                                       self._own_trig)
         return StepOutput(u, mode, a_m, target, self.dy_cmd.copy(), age_s, stale, safety)
 
     def _step_root(self, i: int, target: Array, u: Array, now: float) -> None:

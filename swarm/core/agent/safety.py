@@ -38,10 +38,9 @@ in-process engine).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
-import clarabel
 import numpy as np
-from scipy import sparse
 
 from swarm.core.config import Scenario
 from swarm.core.geometry import Array
@@ -51,8 +50,18 @@ NOMINAL, FILTERED, FALLBACK = 0, 1, 2  # what the filter did to a member's comma
 GRAD_STEP_M = 1e-5  # central-difference step of an obstacle clearance's gradient, m
 SLACK_WEIGHT = 1e3  # weight of the constraints' squared violation in the fallback QP
 DEADLOCK_SLACK = 1e-6  # a pair constraint within this (relative) of its bound binds
+ONE_CONSTRAINT_TOL = 1e-9  # the closed form's point meets the other constraints within this (relative)
 DEADLOCK_MPS = 0.1  # the filter took more than this speed away: turn right (see _solve)
-_P2 = sparse.csc_matrix(np.eye(2))
+if TYPE_CHECKING:
+    from scipy import sparse
+
+
+def _solver_modules() -> tuple[Any, Any]:
+    """Clarabel and scipy.sparse, imported when a filter is made: a process that never
+    filters (the paper's scenarios, the router) does not carry them (about 15 MiB)."""
+    import clarabel
+    from scipy import sparse
+    return clarabel, sparse
 _EYE2 = np.eye(2)
 
 
@@ -88,11 +97,6 @@ class Neighbors:
         return Neighbors(np.zeros(0, dtype=int), np.zeros((0, 2)), np.zeros((0, 2)))
 
 
-def _obstacle_velocity(obs: ObstacleSet) -> Array:
-    v = getattr(obs, "velocity", None)
-    return np.zeros((obs.m, 2)) if v is None else np.asarray(v, dtype=float).reshape(obs.m, 2)
-
-
 def obstacle_gradient(obs: ObstacleSet, p: Array) -> Array:
     """Gradient (k, M, 2) of the clearance of points p (k, 2) by central differences
     (any shape :meth:`ObstacleSet.clearance` knows)."""
@@ -114,19 +118,26 @@ class SafetyFilter:
         self.hi = np.array(params.hi)
         self.solves = 0  # QPs solved so far (members x ticks)
         self.fallbacks = 0  # of which infeasible: the slack QP's command was used
+        clarabel, sparse = _solver_modules()
+        self._clarabel, self._sparse = clarabel, sparse
+        self._p2 = sparse.csc_matrix(np.eye(2))
         self._settings = clarabel.DefaultSettings()
         self._settings.verbose = False
         self._g: dict[int, sparse.csc_matrix] = {}  # m -> the QP's constraint matrix (pattern fixed)
 
     def apply(self, p: Array, psi: Array, u: Array, nb: Neighbors, obs: ObstacleSet,
-              sensed: np.ndarray | None) -> np.ndarray:
+              sensed: np.ndarray | None, heading_trig: Array | None = None) -> np.ndarray:
         """Filter the commands ``u`` (n, 3) in place; returns what was done per member
         (NOMINAL, FILTERED or FALLBACK). ``sensed`` (n, M): which obstacles each member
-        senses (None: all)."""
+        senses (None: all); ``heading_trig`` (n, 2): numpy's cos and sin of ``psi`` if the
+        caller has them."""
         P = self.params
         n = self.n
         status = np.zeros(n, dtype=np.int8)
-        c, s = np.cos(psi), np.sin(psi)
+        if heading_trig is None:
+            c, s = np.cos(psi), np.sin(psi)
+        else:
+            c, s = heading_trig[:, 0], heading_trig[:, 1]
         vw = np.empty((n, 2))  # world velocity of the law's command: R(psi) (vx, vy)
         vw[:, 0] = c * u[:, 0] - s * u[:, 1]
         vw[:, 1] = s * u[:, 0] + c * u[:, 1]
@@ -146,7 +157,7 @@ class SafetyFilter:
         if obs.m and (sensed is None or np.count_nonzero(sensed)):
             orows = np.arange(n) if sensed is None else np.flatnonzero(sensed.any(axis=1))
             cl = obs.clearance(p[orows])
-            vo = _obstacle_velocity(obs)
+            vo = obs.velocity
             omask = np.ones(cl.shape, dtype=bool) if sensed is None else sensed[orows]
             # a constraint n . (v_i - v_o) >= -gamma_o (c - d_safe) holds whatever the
             # gradient n (|n_x|, |n_y| <= 1) while gamma_o (c - d_safe) >= |w_x| + |w_y|,
@@ -231,7 +242,7 @@ class SafetyFilter:
             rows = np.arange(m)
             indices = np.concatenate([rows, [m, m + 2], rows, [m + 1, m + 3]])
             indptr = np.array([0, m + 2, 2 * m + 4])
-            g = sparse.csc_matrix((np.zeros(2 * m + 4), indices, indptr), shape=(m + 4, 2))
+            g = self._sparse.csc_matrix((np.zeros(2 * m + 4), indices, indptr), shape=(m + 4, 2))
             g.data[m:m + 2] = (1.0, -1.0)
             g.data[2 * m + 2:] = (1.0, -1.0)
             self._g[m] = g
@@ -239,13 +250,44 @@ class SafetyFilter:
         g.data[m + 2:2 * m + 2] = -A[:, 1]
         return g
 
+    def _in_box(self, x: Array) -> bool:
+        lo, hi = self.lo, self.hi
+        return bool(lo[0] <= x[0] <= hi[0] and lo[1] <= x[1] <= hi[1])
+
+    def _one_constraint(self, u_nom: Array, A: Array, b: Array) -> tuple[float, float] | None:
+        """The QP's optimum when it is the projection of ``u_nom`` onto the half-plane of
+        one violated constraint, ``u_nom + (b_j - a_j . u_nom) a_j / |a_j|^2`` (the closed
+        form of a single-constraint CBF-QP): if that point meets every other constraint and
+        the box, it is the optimum over their intersection too (the optimum of a larger set,
+        and inside the smaller one); ``u_nom`` itself if it meets them all (the screen of
+        :meth:`apply`, in world coordinates, can differ from this test in the last bit).
+        None otherwise: Clarabel solves it."""
+        viol = b - A @ u_nom
+        if not np.any(viol > 0.0) and self._in_box(u_nom):
+            return float(u_nom[0]), float(u_nom[1])  # feasible: the optimum is the law's own
+        for j in np.flatnonzero(viol > 0.0).tolist():
+            a = A[j]
+            aa = float(a[0] * a[0] + a[1] * a[1])
+            if aa <= 0.0:
+                continue
+            x = u_nom + (float(viol[j]) / aa) * a
+            if not self._in_box(x):
+                continue
+            if np.all(A @ x - b >= -ONE_CONSTRAINT_TOL * (1.0 + np.abs(b))):
+                return float(x[0]), float(x[1])
+        return None
+
     def _qp(self, u_nom: Array, A: Array, b: Array, count: bool = True
             ) -> tuple[tuple[float, float], int]:
         if count:
             self.solves += 1
+        x1 = self._one_constraint(u_nom, A, b)
+        if x1 is not None:
+            return x1, FILTERED
         m = A.shape[0]
         h = np.concatenate([-b, self.hi, -self.lo])
-        r = clarabel.DefaultSolver(_P2, -u_nom, self._constraints(A), h,
+        clarabel, sparse = self._clarabel, self._sparse
+        r = clarabel.DefaultSolver(self._p2, -u_nom, self._constraints(A), h,
                                    [clarabel.NonnegativeConeT(m + 4)], self._settings).solve()
         if r.status == clarabel.SolverStatus.Solved:
             x = np.clip(np.array(r.x), self.lo, self.hi)
