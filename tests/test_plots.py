@@ -321,6 +321,36 @@ def test_plot_experiment_writes_every_figure(tmp_path: Path) -> None:
         assert p.stat().st_size > 10_000
 
 
+def safety_rows() -> list[dict[str, Any]]:
+    """Two scenarios x spreads 5, 10 x filter off/on x seeds 1, 2: off at 10 m, seed 2 of
+    scenario a comes to 0.2 m (a contact); on, every pair keeps 1.2 m or more."""
+    rows = []
+    for scen, sp, on, seed in itertools.product(("a", "b"), (5.0, 10.0), (False, True), (1, 2)):
+        d = 1.2 + seed * 0.1 + (0.5 if scen == "b" else 0.0)
+        contact = not on and sp == 10.0 and seed == 2 and scen == "a"
+        rows.append({"scenario": scen, "seed": seed, ep.SPREAD: sp, ep.SAFETY: on,
+                     "min_interagent_distance_m": 0.2 if contact else d,
+                     "inter_uav_collisions": 1 if contact else 0,
+                     "convergence_time_s": 3.0 + sp / 10 + (0.1 if on else 0.0)})
+    return rows
+
+
+def test_safety_figure_worst_seed_contacts_and_cost() -> None:
+    fig, _ = ep.safety_figure(safety_rows(), [ep.SPREAD, ep.SAFETY])
+    closest, contacts, cost = fig.axes[:3]
+    # the closest pair of the worst seed: scenario a off (solid, first line) reaches 0.2 m at 10 m
+    lines = [ln for ln in closest.lines if ln.get_marker() in ("o", "s")]
+    assert len(lines) == 4
+    assert list(lines[0].get_ydata()) == pytest.approx([1.3, 0.2])
+    assert list(lines[1].get_ydata()) == pytest.approx([1.3, 1.3])
+    assert any(ln.get_linestyle() == ":" and ln.get_ydata()[0] == 1.0 for ln in closest.lines)
+    heights = [round(p.get_height()) for p in contacts.patches if isinstance(p, Rectangle)]
+    assert heights == [0, 1, 0, 0]  # off at 5 and 10 m, then on
+    assert sorted(t.get_text() for t in contacts.texts) == ["0/4", "0/4", "0/4", "1/4"]
+    assert cost.get_ylim()[0] == 0.0
+    plt.close(fig)
+
+
 def test_layer_plot_marks_layers_without_a_value() -> None:
     fig = ep.layer_figure(grid_rows(), GRID)
     na = [ln for ax in fig.axes for ln in ax.lines if ln.get_gid() == ep.MISSING_GID]

@@ -271,20 +271,96 @@ def _series_plot(rows: list[dict[str, Any]], grid: list[str], x: str, split: lis
     _finish(fig, path, f"median over seeds; {HOLDING}", grid, base, {x, *split})
 
 
-SAFETY_METRICS = (("min_interagent_distance_m", "min inter-UAV distance over the run [m]"),
-                  ("inter_uav_collisions", "inter-UAV contact episodes"),
-                  ("convergence_time_s", "convergence time [s]"))
+def _on(v: Any) -> bool:
+    return v is True or str(v).lower() in ("true", "1")
 
 
 def _safety_plot(rows: list[dict[str, Any]], grid: list[str], path: Path) -> None:
-    """The safety filter on and off against the take-off spread (``swarm experiment safety``)."""
-    fig, base = series_figure(rows, grid, SPREAD, [SAFETY], "initial spread around the slot [m]",
-                              metrics=SAFETY_METRICS)
-    for ax in fig.axes[:1]:
-        ax.axhline(1.0, color="#d62728", lw=0.8, ls="--")
-        ax.text(0.01, 1.0, " twice the body radius (d_min)", color="#d62728", fontsize=8, va="bottom",
-                transform=ax.get_yaxis_transform())
-    _finish(fig, path, "median over seeds", grid, base, {SPREAD, SAFETY})
+    fig, base = safety_figure(rows, grid)
+    seeds = len({r.get("seed") for r in rows})
+    _finish(fig, path, f"the safety filter from take-off clusters ({seeds} seeds per point)", grid, base,
+            {SPREAD, SAFETY})
+
+
+def safety_figure(rows: list[dict[str, Any]], grid: list[str],
+                  d_min_m: float = 1.0) -> tuple[Figure, dict[str, Any]]:
+    """The safety filter against the take-off spread (``swarm experiment safety``): the
+    closest pair of the worst seed per scenario, the runs with a contact (bars, each
+    labelled with its count of the runs), and the convergence time, filter off (solid)
+    and on (dashed)."""
+    base = _bases(rows, grid)
+    sel = [r for r in _baseline(rows, grid, {SPREAD, SAFETY}, base) if _num(r.get(SPREAD)) == _num(r.get(SPREAD))]
+    spreads = sorted({_num(r[SPREAD]) for r in sel})
+    scenarios = sorted({r["scenario"] for r in sel})
+    fig, axes = plt.subplots(1, 3, figsize=(15.0, 4.2), dpi=110, layout="constrained")
+    ax = axes[0]
+    for c, scen in enumerate(scenarios):
+        for on in (False, True):
+            y = []
+            for sp in spreads:
+                v = [_num(r.get("min_interagent_distance_m")) for r in sel
+                     if r["scenario"] == scen and _num(r[SPREAD]) == sp and _on(r[SAFETY]) == on]
+                v = [x for x in v if np.isfinite(x)]
+                y.append(min(v) if v else np.nan)
+            # each scenario a little apart along x: the circles start as the straight
+            # runs do, so their closest pairs (during convergence) often coincide
+            xs = np.array(spreads) + (c - (len(scenarios) - 1) / 2) * 0.012 * (spreads[-1] - spreads[0] or 1.0)
+            ax.plot(xs, y, color=SCENARIO_COLOURS[c % len(SCENARIO_COLOURS)],
+                    ls="--" if on else "-", marker="s" if on else "o", ms=5, lw=1.6)
+    ax.axhline(d_min_m, color="#d62728", lw=0.9, ls=":")
+    ax.set_ylim(bottom=0.0)
+    ax.set_xlabel("initial spread around the slot [m]")
+    ax.set_ylabel("closest pair over the run, worst seed [m]")
+    ax.set_title("closest two UAVs come", fontsize=10)
+    ax = axes[1]
+    width = 0.38 * (spreads[1] - spreads[0] if len(spreads) > 1 else 1.0)
+    for k, on in enumerate((False, True)):
+        counts, totals = [], []
+        for sp in spreads:
+            rs = [r for r in sel if _num(r[SPREAD]) == sp and _on(r[SAFETY]) == on]
+            counts.append(sum(1 for r in rs if _num(r.get("inter_uav_collisions")) > 0))
+            totals.append(len(rs))
+        x = np.array(spreads) + (k - 0.5) * width
+        bars = ax.bar(x, counts, width=width * 0.95, color="#7f7f7f" if not on else "#2ca02c",
+                      label="filter on" if on else "filter off")
+        for b_, n_, t_ in zip(bars, counts, totals, strict=True):
+            ax.text(b_.get_x() + b_.get_width() / 2, b_.get_height(), f"{n_}/{t_}", ha="center",
+                    va="bottom", fontsize=8)
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_ylim(0, max(1, ax.get_ylim()[1] * 1.15))
+    ax.set_xticks(spreads)
+    ax.set_xlabel("initial spread around the slot [m]")
+    ax.set_ylabel("runs with a contact (a pair closer than d_min)")
+    ax.set_title("contacts, all scenarios and seeds", fontsize=10)
+    ax.legend(fontsize=8, loc="upper left", frameon=False)
+    ax = axes[2]
+    for on in (False, True):
+        med, lo, hi = [], [], []
+        for sp in spreads:
+            v = [_num(r.get("convergence_time_s")) for r in sel
+                 if _num(r[SPREAD]) == sp and _on(r[SAFETY]) == on]
+            v = [x for x in v if np.isfinite(x)]
+            med.append(float(np.median(v)) if v else np.nan)
+            lo.append(float(np.quantile(v, 0.25)) if v else np.nan)
+            hi.append(float(np.quantile(v, 0.75)) if v else np.nan)
+        col = "#2ca02c" if on else "#7f7f7f"
+        ax.plot(spreads, med, color=col, ls="--" if on else "-", marker="s" if on else "o",
+                label="filter on" if on else "filter off")
+        ax.fill_between(spreads, lo, hi, color=col, alpha=0.25 if not on else 0.15, lw=0)
+    ax.set_ylim(bottom=0.0)
+    ax.set_xlabel("initial spread around the slot [m]")
+    ax.set_ylabel("convergence time [s]")
+    ax.set_title("what it costs: median, band 25-75 %", fontsize=10)
+    ax.legend(fontsize=8, loc="lower right", frameon=False)
+    for a in axes:
+        a.grid(alpha=0.3)
+    handles: list[Artist] = [Line2D([], [], color=SCENARIO_COLOURS[c % len(SCENARIO_COLOURS)], lw=2, label=scen)
+                             for c, scen in enumerate(scenarios)]
+    handles += [Line2D([], [], color="k", ls="-", marker="o", label="filter off"),
+                Line2D([], [], color="k", ls="--", marker="s", label="filter on"),
+                Line2D([], [], color="#d62728", ls=":", label=f"d_min = {d_min_m:g} m (twice the body radius)")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8, frameon=False)
+    return fig, base
 
 
 def _text_colour(rgba: Sequence[float]) -> str:
