@@ -34,9 +34,6 @@ TOLERANCE_M = 0.15  # realtime against realtime: one control period of lag at 2 
 # RSS is compared over the flood, from WARM_S after the router is up to the flood's end
 # (the start-up and the end of a run, writing its results, have peaks of their own)
 WARM_S = 4.0
-# zenoh's receive path keeps about 20 MiB of buffers once a large message has reached a
-# process (measured: the same after 20 or 400 messages of 1 MiB): a fixed cost, not growth
-ZENOH_LARGE_MESSAGE_MIB = 24.0
 
 
 def role(p: psutil.Process) -> str:
@@ -124,11 +121,11 @@ def test_a_flood_on_a_leader_key_leaves_the_followers_flying(attack: str, clean:
         b = base["uav"][uid]
         if b["max_deviation_clear_m"] is not None:
             assert u["max_deviation_clear_m"] == pytest.approx(b["max_deviation_clear_m"], abs=TOLERANCE_M), uid
-    # memory: every process within 20 % of the clean run's (the router, which the large
-    # messages reach before its size limit drops them: plus zenoh's fixed buffers)
+    # memory: every process within 20 % of the clean run's, the router included, which the
+    # large messages reach before its size limit drops them (zenoh's shared-memory pool,
+    # 16 MiB mapped on the first message over 3 KiB, is off: swarm/wire/transport.py)
     for who, mib in run["rss"].items():
-        bound = 1.2 * clean["rss"][who] + (ZENOH_LARGE_MESSAGE_MIB if who == "router" and attack == "big" else 0.0)
-        assert mib <= bound, (who, mib, clean["rss"][who])
+        assert mib <= 1.2 * clean["rss"][who], (who, mib, clean["rss"][who])
     # what reached the followers was dropped and counted, and the verdict says so
     ag = doc["runtime"]["agents"]
     if attack == "replay":  # every replayed state refused (in zenoh's callback)

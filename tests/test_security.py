@@ -20,7 +20,7 @@ from conftest import child_env, start_router, stop, swarm_cmd
 
 from swarm.core.errors import ConfigError
 from swarm.wire.keys import acl, load_key, load_keyset, roles
-from swarm.wire.transport import Keys, open_session
+from swarm.wire.transport import Keys, open_session, session_config
 
 RUN = "sec"
 K = Keys(RUN)
@@ -57,6 +57,19 @@ def test_key_set_files_are_private_and_each_role_loads(v_keys: Path) -> None:
     assert len(set(pw.values())) == len(pw)  # one password per role
     lines = (v_keys / "passwords.txt").read_text().splitlines()
     assert sorted(ln.split(":")[0] for ln in lines) == sorted(pw)
+
+
+def test_every_session_has_zenohs_shared_memory_off(v_keys: Path) -> None:
+    """The router, an insecure client, a secured router and a keyed client: no 16 MiB
+    shared-memory pool mapped on the first message over 3 KiB (docs/PROTOCOL.md,
+    "Sessions"), so a flood of large payloads does not grow the router."""
+    confs = [session_config(mode="router", listen=["tcp/127.0.0.1:0"]),
+             session_config(connect=["tcp/127.0.0.1:7447"]),
+             session_config(mode="router", listen=["tls/127.0.0.1:0"], secure=v_keys),
+             session_config(connect=["tls/127.0.0.1:7447"], key=load_key(v_keys / "uav-2.json5", user="uav-2"))]
+    for c in confs:
+        assert json.loads(c.get_json("transport/shared_memory/enabled")) is False
+    assert json.loads(zenoh.Config().get_json("transport/shared_memory/enabled")) is True  # zenoh's default
 
 
 def test_keys_refuses_a_directory_holding_a_set(v_keys: Path) -> None:

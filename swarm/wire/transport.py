@@ -91,6 +91,11 @@ def session_config(*, mode: str = "client", connect: Sequence[str] = (),
     c.insert_json5("scouting/gossip/enabled", "false")
     # no fragmented message larger than this is reassembled (zenoh's default is 1 GiB)
     c.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE_BYTES))
+    # zenoh's shared-memory transport maps a 16 MiB pool in a process on the first message
+    # over 3 KiB it handles (the router too, for messages its size limit then drops: a
+    # flood of large payloads cost it +20 to +36 MiB); the swarm's messages are small and
+    # cross TCP or TLS anyway (docs/PROTOCOL.md, "Sessions")
+    c.insert_json5("transport/shared_memory/enabled", "false")
     if lease_ms is not None:
         c.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
     if connect_timeout_ms is not None:
