@@ -116,3 +116,28 @@ def test_inbox_drain_yields_to_the_loop() -> None:
 
     asyncio.run(go())
     assert order == ["a0", "a1", "a2", "timer", "b0"]
+
+
+def test_realtime_node_listens_near_and_subscribes_further_once_told() -> None:
+    """A realtime agent listens from the start to the leaders one loss can give it (its
+    leader and its leader's leader in a deep V), a lockstep one to every ancestor; once
+    the tick names its leader and that one's leader lost, the realtime agent asks to
+    listen to the next one up (re-parenting, docs/PROTOCOL.md)."""
+    s = load_scenario("v-straight", ['formation="v:4"'])
+    f = s.flight_formation
+    deep = max(f.ids, key=lambda u: (f.layer[f.index(u)], u))  # the end of an arm, layer 4
+    chain = [deep]
+    while f.leaders[f.index(chain[-1])]:
+        chain.append(f.leaders[f.index(chain[-1])][0])
+    parent, grand, great = chain[1], chain[2], chain[3]
+    rt = AgentNode(s, f, deep, engine="realtime")
+    assert set(rt.listen) == {parent, grand}
+    assert set(AgentNode(s, f, deep, engine="lockstep").listen) == set(chain[1:]) | {
+        u for u in f.ids if f.layer[f.index(u)] == 1}
+    rt.on_tick(TickMsg(0, 0.0))
+    assert rt.take_new_listens() == []
+    rt.on_tick(TickMsg(1, 0.02, (parent,)))  # one loss: the grandparent, already heard
+    assert rt.take_new_listens() == []
+    rt.on_tick(TickMsg(2, 0.04, (parent, grand)))
+    assert rt.take_new_listens() == [great]
+    assert rt.take_new_listens() == []  # once

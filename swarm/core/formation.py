@@ -393,20 +393,30 @@ def acting_root(f: Formation, unavailable: frozenset[int] | set[int]) -> int | N
     return min(cands, key=lambda i: f.ids[i]) if cands else None
 
 
-def potential_leaders(f: Formation, i: int) -> tuple[int, ...]:
+def potential_leaders(f: Formation, i: int, depth: int | None = None) -> tuple[int, ...]:
     """Ids of every UAV that :func:`reparent_links` can make a leader of UAV index ``i``:
-    its ancestors and the layer-1 UAVs (a takeover), sorted. A runtime agent listens to
-    all of them from the start, so that it holds a new leader's states at once."""
+    its ancestors and the layer-1 UAVs (a takeover), sorted. A lockstep agent listens to
+    all of them from the start, so that it holds a new leader's states at once.
+
+    ``depth``: only the ancestors at most that many links up, and layer 1 if the root is
+    fewer than ``depth`` links up (2: its leaders and theirs, and layer 1 for a follower
+    of the root: every leader a single loss can give it): what a realtime agent listens
+    to from the start (a deep V's deepest UAV has K ancestors)."""
     if i == f.root:
         return ()
     seen: set[int] = set()
-    todo = list(f.leaders[i])
-    while todo:
-        u = todo.pop()
+    root_at = math.inf
+    todo = [(u, 1) for u in f.leaders[i]]
+    while todo:  # breadth first: each ancestor at its least depth
+        u, d = todo.pop(0)
         if u not in seen:
             seen.add(u)
-            todo += f.leaders[f.index(u)]
-    seen.update(f.ids[j] for j in range(f.n) if f.layer[j] == 1)
+            if f.index(u) == f.root:
+                root_at = min(root_at, d)
+            if depth is None or d < depth:
+                todo += [(v, d + 1) for v in f.leaders[f.index(u)]]
+    if depth is None or root_at < depth:
+        seen.update(f.ids[j] for j in range(f.n) if f.layer[j] == 1)
     seen.discard(f.ids[i])
     return tuple(sorted(seen))
 

@@ -53,6 +53,9 @@ SEQ_WINDOW_S = 1.0  # realtime: a message at most this far ahead of the newest t
 MAX_LATENCY_US = 1e7  # a latency sample beyond 10 s comes from a bad clock stamp: not kept
 EPS_S = 1e-9
 MAX_HELD_OBSTACLE_SETS = 64
+# a realtime agent listens from the start to the ancestors at most this many links up (and
+# layer 1): every leader one loss can give it; a lockstep agent to all of them (exactness)
+REALTIME_LISTEN_DEPTH = 2
 
 
 class Link(Protocol):
@@ -116,10 +119,14 @@ class AgentNode:
         self.dt = s.dt_s
         own = tuple(sorted(set(f.leaders[self.index])))
         # re-parenting (docs/PROTOCOL.md, "Re-parenting"): the agent listens to every UAV
-        # that can become its leader, and passes a state on (through its link) only while
-        # the tick's lost and rejoining lists make its sender a leader
+        # that can become its leader (realtime: every one a single loss can give it, and
+        # more once the tick's lists name them, :meth:`take_new_listens`), and passes a
+        # state on (through its link) only while the tick's lost and rejoining lists make
+        # its sender a leader
         self.reparent = s.resilience.reparent
-        self.listen: tuple[int, ...] = potential_leaders(f, self.index) if self.reparent else own
+        depth = None if self.lockstep else REALTIME_LISTEN_DEPTH
+        self.listen: tuple[int, ...] = potential_leaders(f, self.index, depth) if self.reparent else own
+        self._new_listens: list[int] = []
         self._links = LinkCache(f)
         self._flown: Links = self._links.none  # what the batch flies
         self._announced: Links = self._links.none  # whose states pass on from this tick
@@ -203,10 +210,21 @@ class AgentNode:
                 if iv[1] > k:
                     iv[1] = k
         for lid in sorted(now - was):
+            if lid not in self.rx_seq:  # realtime: a leader beyond what it listens to
+                self.rx_seq[lid] = -1
+                self._new_listens.append(lid)
             self._accept.setdefault(lid, []).append([k, math.inf])
             for msg, payload, at in sorted(self._held.pop(lid, []), key=lambda h: h[0].seq):
                 if msg.seq >= k:
                     self._transmit(msg, payload, at)
+
+    def take_new_listens(self) -> list[int]:
+        """Leaders the newest tick gave this agent that it did not listen to (realtime:
+        beyond :data:`REALTIME_LISTEN_DEPTH`, after several losses): the shell subscribes
+        to their states; until the first arrives the agent waits for them as for any
+        leader."""
+        out, self._new_listens = self._new_listens, []
+        return out
 
     # ---- trust nothing: a message's tick must lie in a window around the newest tick held
     @property

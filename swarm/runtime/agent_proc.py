@@ -161,6 +161,8 @@ class AgentShell:
                 return
             if node.on_tick(msg):
                 self._republish()
+            for lid in node.take_new_listens():  # realtime, after several losses
+                self._listen(node, lid)
             if node.done:
                 self.finished.set()
                 return
@@ -168,6 +170,13 @@ class AgentShell:
             return
         if node.lockstep and node.lockstep_ready():
             self._step_lockstep()
+
+    def _listen(self, node: AgentNode, lid: int) -> None:
+        """Subscribe to leader ``lid``'s states (lockstep: every one, in order)."""
+        assert self.mesh is not None
+        self.mesh.subscribe_timed(self.keys.state(lid), self._on_state, rank=self._state_rank(node, lid),
+                                  every=node.lockstep)
+        log.debug("listening to uav %d", lid)
 
     @staticmethod
     def _state_rank(node: AgentNode, lid: int) -> Any:
@@ -287,8 +296,7 @@ class AgentShell:
                 mesh.subscribe(keys.neighbors(opts.uav), self._on_data, every=every)
             mesh.subscribe(keys.tick, self._on_data, every=every)
             for lid in node.listen:  # its leaders, and those re-parenting can give it
-                mesh.subscribe_timed(keys.state(lid), self._on_state, rank=self._state_rank(node, lid),
-                                     every=node.lockstep)
+                self._listen(node, lid)
             if node.s.faults is not None:  # the fault layer: its counters, on request
                 mesh.queryable(keys.agent_faults(opts.uav), self._on_faults_query)
             mesh.watch_liveliness(keys.alive_world_ids, self._on_world_id)
