@@ -43,6 +43,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--insecure", action="store_true",
                    help="multi-process: no credentials on the run's router (anyone on the host may "
                    "join); by default it is secured with keys made for the run")
+    p.add_argument("--agents-per-process", type=int, default=1, metavar="K",
+                   help="multi-process: K UAV agents in each agent process (default 1: one process per UAV)")
     p.set_defaults(func=cmd_run)
 
 
@@ -132,7 +134,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     done = run(s, engine, out, argv=argv, figures=not args.no_figures, record=not args.no_record,
                rerun=args.rerun, timeout_s=args.timeout_s, on_start=announce,
-               secure=not args.insecure)
+               secure=not args.insecure, agents_per_process=args.agents_per_process)
     assert done.out is not None
     if args.quiet:
         print(done.out)

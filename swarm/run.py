@@ -34,13 +34,26 @@ class Outcome:
 def run(s: Scenario, engine: Engine, out: Path | None, *, argv: list[str] | None = None,
         figures: bool = True, record: bool = True, rerun: str | None = None,
         timeout_s: float = 60.0, on_start: Callable[[], None] | None = None,
-        secure: bool = True) -> Outcome:
+        secure: bool = True, agents_per_process: int = 1) -> Outcome:
     """Fly ``s`` in ``engine`` and write its run directory at ``out`` (new or empty; it is
     checked before any work). ``out=None`` writes nothing (a sweep keeps the metrics only).
     ``rerun`` (spawn, serve, save) starts a live monitor beside a multi-process run;
     ``on_start`` is called once the options are checked, as the run starts; ``secure``
-    (multi-process) protects the run's router with keys made for the run."""
+    (multi-process) protects the run's router with keys made for the run;
+    ``agents_per_process`` (multi-process) composes that many UAV agents in each agent
+    process."""
     argv = list(argv or [])
+    if agents_per_process != 1:
+        if not engine.multiprocess:
+            raise ConfigError("--agents-per-process", str(agents_per_process),
+                              "needs --engine lockstep or realtime (the in-process engine flies every UAV "
+                              "in one process already)")
+        if agents_per_process < 1:
+            raise ConfigError("--agents-per-process", str(agents_per_process), "must be at least 1")
+        if s.faults is not None and s.faults.processes:
+            raise ConfigError("--agents-per-process", str(agents_per_process),
+                              "[[faults.process]] kills and restarts one UAV's process: not with "
+                              "composed agents (use 1)")
     if rerun is not None and not engine.multiprocess:
         raise ConfigError("--rerun", "", "needs --engine lockstep or realtime (the in-process engine "
                           "finishes before a viewer is up; it saves recording.rrd: open it with "
@@ -63,9 +76,11 @@ def run(s: Scenario, engine: Engine, out: Path | None, *, argv: list[str] | None
     if out is None:
         with tempfile.TemporaryDirectory() as td:
             doc = run_multiprocess(s, engine=engine, out=Path(td) / "run", argv=argv, figures=False,
-                                   record=False, rerun=rerun, timeout_s=timeout_s, secure=secure)
+                                   record=False, rerun=rerun, timeout_s=timeout_s, secure=secure,
+                                   agents_per_process=agents_per_process)
         doc.pop("run_dir")
         return Outcome(doc, None)
     doc = run_multiprocess(s, engine=engine, out=Path(out), argv=argv, figures=figures, record=record,
-                           rerun=rerun, timeout_s=timeout_s, secure=secure)
+                           rerun=rerun, timeout_s=timeout_s, secure=secure,
+                           agents_per_process=agents_per_process)
     return Outcome(doc, Path(doc.pop("run_dir")))

@@ -41,6 +41,7 @@ class AgentOptions:
     timeout_s: float = 60.0
     lease_ms: int = DEFAULT_LEASE_MS
     key: Key | None = None  # credentials for a secured router
+    report_inbox: bool = True  # report the process's inbox drops (one agent of a composed process)
 
 
 class AgentShell:
@@ -260,7 +261,9 @@ class AgentShell:
         cpu = ru.ru_utime + ru.ru_stime
         t0, c0 = self._first_step or (time.perf_counter(), cpu)
         t1, c1 = self._last_step or (t0, c0)
-        drops = self.mesh.inbox.counts() if self.mesh is not None else {}
+        # the inbox is the process's: in a composed process its drops are reported by the
+        # first agent of the group only (so that the world's sums stay right)
+        drops = self.mesh.inbox.counts() if self.mesh is not None and self.opts.report_inbox else {}
         rejected = (sum(node.rejected.values()) + sum(drops.get("oversize", {}).values())
                     + sum(drops.get("refused", {}).values()))
         return AgentReport(node.uav, node.steps, self.deadline_misses, p99, cpu, rss_mb,
@@ -269,11 +272,16 @@ class AgentShell:
                            sum(drops.get("superseded", {}).values()))
 
     # ---- lifecycle
-    async def run(self) -> int:
+    async def run(self, shared: Mesh | None = None) -> int:
+        """Fly this UAV to the end of the run; ``shared``: the session of a composed
+        process (several agents, :func:`run_agents`), which outlives this agent."""
         opts, keys, loop = self.opts, self.keys, self.loop
-        mesh = Mesh.open(keys, loop, connect=opts.connect, lease_ms=opts.lease_ms,
-                         connect_timeout_ms=int(opts.timeout_s * 1000), key=opts.key)
-        mesh.inbox.on_error = self._on_handler_error
+        if shared is None:
+            mesh = Mesh.open(keys, loop, connect=opts.connect, lease_ms=opts.lease_ms,
+                             connect_timeout_ms=int(opts.timeout_s * 1000), key=opts.key)
+            mesh.inbox.on_error = self._on_handler_error
+        else:
+            mesh = shared.scope()
         self.mesh = mesh
         try:
             mesh.watch_liveliness(keys.alive_world, self._on_world_alive)
@@ -329,6 +337,10 @@ class AgentShell:
                      dict(node.rejected) or "", rep.corrupted, rep.superseded)
             return 0
         finally:
+            # a composed agent's scope: its own subscriptions and token only (the world
+            # sees this UAV leave), the shared session stays for the others
+            if shared is not None:
+                self.node = None
             mesh.close()
 
     async def _watch_parent(self) -> None:
@@ -391,4 +403,54 @@ def run_agent(opts: AgentOptions) -> int:
         return 1
 
 
-__all__ = ["AgentOptions", "AgentShell", "run_agent"]
+async def _amain_composed(group: Sequence[AgentOptions]) -> int:
+    """Several agents on one session and one event loop: each its own node, keys, token
+    and report; the exit status is the worst of theirs."""
+    loop = asyncio.get_running_loop()
+    o = group[0]
+    shells = [AgentShell(opts, loop) for opts in group]
+    mesh = Mesh.open(shells[0].keys, loop, connect=o.connect, lease_ms=o.lease_ms,
+                     connect_timeout_ms=int(o.timeout_s * 1000), key=o.key)
+
+    def on_error(e: BaseException) -> None:  # a handler raised: which one is not known
+        for sh in shells:
+            sh._on_handler_error(e)
+
+    mesh.inbox.on_error = on_error
+
+    async def one(sh: AgentShell) -> int:
+        try:
+            return await sh.run(shared=mesh)
+        except RuntimeFailure as e:
+            log.error("uav %d: %s", sh.opts.uav, e)
+            return 1
+
+    async def every() -> list[int]:
+        return list(await asyncio.gather(*(one(sh) for sh in shells)))
+
+    try:
+        status, sig = await until_signal(every())
+    finally:
+        mesh.close()
+    if sig:
+        log.info("stopped by signal %d", sig)
+        return 128 + sig
+    assert status is not None
+    return max(status)
+
+
+def run_agents(group: Sequence[AgentOptions]) -> int:
+    """Run the agents of ``group`` (one UAV each) in this process (composed, as ROS 2
+    composes nodes in one container): one zenoh session, one event loop; the world and
+    the protocol cannot tell them from one process each. The exit status."""
+    if len(group) == 1:
+        return run_agent(group[0])
+    die_with_parent()
+    try:
+        return asyncio.run(_amain_composed(group))
+    except (RuntimeFailure, ConnectionError) as e:
+        log.error("%s", e)
+        return 1
+
+
+__all__ = ["AgentOptions", "AgentShell", "run_agent", "run_agents"]

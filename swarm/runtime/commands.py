@@ -23,11 +23,11 @@ from swarm.core.enums import Engine
 from swarm.core.errors import ConfigError
 from swarm.core.formation import load_formation, read_text
 from swarm.output.rundir import check_out_dir
-from swarm.runtime.agent_proc import AgentOptions, run_agent
+from swarm.runtime.agent_proc import AgentOptions, run_agents
 from swarm.runtime.lifecycle import setup_logging
 from swarm.runtime.router import DEFAULT_LISTEN, run_router
 from swarm.runtime.world_proc import WorldOptions, run_world
-from swarm.wire.keys import ALL_RUNS, load_key, load_keyset, make_keys, roles, uav_role
+from swarm.wire.keys import ALL_RUNS, group_ids, group_role, load_key, load_keyset, make_keys, parse_ids, roles
 from swarm.wire.transport import Keys, endpoints
 
 DEFAULT_RUN = "default"
@@ -49,6 +49,8 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--run", default=ALL_RUNS, help="run id the set is for (default: any)")
     p.add_argument("--san", action="append", default=[], metavar="HOST",
                    help="a name or address the router is reached by (TLS; repeatable)")
+    p.add_argument("--agents-per-process", type=int, default=1, metavar="K",
+                   help="also a role for each process of K UAVs in formation order (swarm agent --id a,b,c)")
     p.set_defaults(func=cmd_keys)
 
     p = sub.add_parser("router", help="a zenoh router (multi-process runs)")
@@ -73,8 +75,9 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--no-record", action="store_true")
     p.set_defaults(func=cmd_world)
 
-    p = sub.add_parser("agent", help="one UAV's agent process of a multi-process run")
-    p.add_argument("--id", type=int, required=True, dest="uav", help="UAV id")
+    p = sub.add_parser("agent", help="the agent process of one UAV (or several) of a multi-process run")
+    p.add_argument("--id", required=True, dest="uav", metavar="IDS",
+                   help="UAV id; several, composed in one process: 3,4,5 or 3-12")
     _connect_arg(p)
     p.set_defaults(func=cmd_agent)
 
@@ -83,10 +86,11 @@ def cmd_keys(args: argparse.Namespace) -> int:
     f = load_formation(args.formation)
     if args.run != ALL_RUNS:
         Keys(args.run)  # a run id the protocol accepts
-    out = make_keys(args.dir, f, run=args.run, sans=args.san)
+    groups = group_ids(f.ids, args.agents_per_process) if args.agents_per_process != 1 else []
+    out = make_keys(args.dir, f, run=args.run, sans=args.san, groups=groups)
     print(f"key set for formation {f.name} ({f.n} UAVs, run {args.run}) in {out}:")
     print(f"  router: swarm router --secure {out}")
-    print(f"  clients: --key {out}/<role>.json5, roles: {', '.join(roles(f.ids))}")
+    print(f"  clients: --key {out}/<role>.json5, roles: {', '.join(roles(f.ids, groups))}")
     return 0
 
 
@@ -143,7 +147,10 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    setup_logging(f"agent-{args.uav}")
-    key = load_key(args.key, user=uav_role(args.uav)) if args.key is not None else None
-    return run_agent(AgentOptions(uav=args.uav, run=args.run, connect=endpoints(args.connect),
-                                  timeout_s=args.timeout_s, key=key))
+    ids = parse_ids(args.uav)
+    setup_logging(f"agent-{ids[0]}" if len(ids) == 1 else group_role(ids))
+    key = load_key(args.key, user=group_role(ids)) if args.key is not None else None
+    connect = endpoints(args.connect)
+    group = [AgentOptions(uav=u, run=args.run, connect=connect, timeout_s=args.timeout_s, key=key,
+                          report_inbox=j == 0) for j, u in enumerate(ids)]
+    return run_agents(group)

@@ -47,7 +47,7 @@ from swarm.runtime.commands import resolved_scenario_file
 from swarm.runtime.lifecycle import PARENT_ENV
 from swarm.runtime.world_proc import EXIT_OUTPUT
 from swarm.wire.codec import decode
-from swarm.wire.keys import ALL_RUNS, load_key, make_keys, uav_role
+from swarm.wire.keys import ALL_RUNS, group_ids, group_role, load_key, make_keys, uav_role
 from swarm.wire.transport import Keys, Mesh
 from world.sim import n_ticks
 
@@ -277,9 +277,10 @@ def _failed_dir(out: Path) -> Path:
 
 
 @contextlib.contextmanager
-def run_keys(s: Scenario, secure: bool) -> Iterator[Path | None]:
+def run_keys(s: Scenario, secure: bool, groups: list[tuple[int, ...]] | None = None) -> Iterator[Path | None]:
     """The key set of one run (None if not ``secure``): made in a private temporary
-    directory (0700; under ``$XDG_RUNTIME_DIR`` when it is usable) and removed at the end."""
+    directory (0700; under ``$XDG_RUNTIME_DIR`` when it is usable) and removed at the end.
+    ``groups``: the UAVs of each composed agent process (a role each)."""
     if not secure:
         yield None
         return
@@ -288,7 +289,7 @@ def run_keys(s: Scenario, secure: bool) -> Iterator[Path | None]:
     _remove_stale_keys(Path(base or tempfile.gettempdir()))
     d = Path(tempfile.mkdtemp(prefix=f"swarm-keys-{os.getpid()}-", dir=base))
     try:
-        make_keys(d, s.flight_formation, run=ALL_RUNS)
+        make_keys(d, s.flight_formation, run=ALL_RUNS, groups=groups or [])
         yield d
     finally:
         shutil.rmtree(d, ignore_errors=True)
@@ -311,18 +312,22 @@ def _remove_stale_keys(base: Path) -> None:
 
 def run_multiprocess(s: Scenario, *, engine: Engine, out: Path, argv: list[str], figures: bool = True,
                      record: bool = True, rerun: str | None = None,
-                     timeout_s: float = 60.0, secure: bool = True) -> dict[str, Any]:
+                     timeout_s: float = 60.0, secure: bool = True,
+                     agents_per_process: int = 1) -> dict[str, Any]:
     """Run ``s`` as separate processes over Zenoh and write the run directory ``out``;
     returns its metrics document. ``secure`` (the default) protects the run's router with
-    credentials made for this run (:func:`run_keys`). Raises :class:`RuntimeFailure` if it fails,
+    credentials made for this run (:func:`run_keys`); ``agents_per_process`` UAV agents
+    share each agent process (``swarm agent --id a,b,c``). Raises :class:`RuntimeFailure` if it fails,
     :class:`KeyboardInterrupt` on Ctrl-C (every child is stopped either way)."""
     if not engine.multiprocess:
         raise ConfigError("--engine", "engine", f"not a multi-process engine: {engine!r}")
     out = check_out_dir(Path(out))
     holder: dict[str, Any] = {}
     try:
-        with run_keys(s, secure) as kdir:
-            asyncio.run(_launch(s, engine, out, argv, figures, record, rerun, timeout_s, kdir, holder))
+        groups = group_ids(s.flight_formation.ids, agents_per_process)
+        with run_keys(s, secure, [g for g in groups if len(g) > 1]) as kdir:
+            asyncio.run(_launch(s, engine, out, argv, figures, record, rerun, timeout_s, kdir, holder,
+                                groups))
     finally:
         if "launch" in holder:
             holder["launch"].kill_all_now()
@@ -351,7 +356,7 @@ async def _read_ready(child: Child, timeout_s: float) -> str:
 
 async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figures: bool,
                   record: bool, rerun: str | None, timeout_s: float, kdir: Path | None,
-                  holder: dict[str, Any]) -> None:
+                  holder: dict[str, Any], groups: list[tuple[int, ...]] | None = None) -> None:
     loop = asyncio.get_running_loop()
     task = asyncio.current_task()
     assert task is not None
@@ -414,8 +419,14 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
 
             launch.agent_args = agent_args
             mesh.queryable(keys.launcher_all, launch.on_process_query)
-            for uid in f.ids:
-                await launch.spawn(f"agent-{uid}", "agent", agent_args(int(uid)), uav=int(uid))
+            for g in groups or [(int(u),) for u in f.ids]:
+                if len(g) == 1:
+                    await launch.spawn(f"agent-{g[0]}", "agent", agent_args(g[0]), uav=g[0])
+                else:  # composed: one process, several agents (its own role on a secured run)
+                    ids = ",".join(str(u) for u in g)
+                    await launch.spawn(group_role(g).replace("uavs-", "agents-"), "agent",
+                                       ["agent", "--id", ids, "--connect", endpoint, "--run", run,
+                                        "--timeout-s", f"{timeout_s + 5:g}", *key_arg(group_role(g))])
             await _wait_up(launch, f.ids, deadline)
             await _wait_world(launch, s, engine, out)
             await _wait_agents(launch)

@@ -61,8 +61,44 @@ def uav_role(uid: int) -> str:
     return f"uav-{int(uid)}"
 
 
-def roles(ids: Iterable[int]) -> list[str]:
-    return ["world", "launcher", "monitor", *(uav_role(u) for u in ids)]
+def group_role(ids: Sequence[int]) -> str:
+    """The role of a process flying UAVs ``ids``: ``uav-<id>`` for one, ``uavs-3_4_5`` for
+    several (composed agents: ``swarm agent --id 3,4,5``)."""
+    if len(ids) == 1:
+        return uav_role(ids[0])
+    return "uavs-" + "_".join(str(int(u)) for u in ids)
+
+
+def roles(ids: Iterable[int], groups: Sequence[Sequence[int]] = ()) -> list[str]:
+    return ["world", "launcher", "monitor", *(uav_role(u) for u in ids),
+            *(group_role(g) for g in groups if len(g) > 1)]
+
+
+def parse_ids(text: str, what: str = "--id") -> tuple[int, ...]:
+    """``3``, ``3,4,5``, ``3-12`` or ``1-3,7``: the UAV ids, in the order given, each once
+    (:class:`ConfigError` naming ``what`` otherwise)."""
+    out: list[int] = []
+    for part in str(text).split(","):
+        a, sep, b = part.strip().partition("-")
+        try:
+            lo = int(a)
+            hi = int(b) if sep else lo
+        except ValueError:
+            raise ConfigError(what, text, "expected ids like 3, 3,4,5 or 3-12") from None
+        if lo < 0 or hi < lo or hi - lo >= 10_000:
+            raise ConfigError(what, text, f"bad range {part.strip()!r}")
+        out += range(lo, hi + 1)
+    if len(set(out)) != len(out):
+        raise ConfigError(what, text, "an id is named twice")
+    return tuple(out)
+
+
+def group_ids(ids: Sequence[int], k: int) -> list[tuple[int, ...]]:
+    """``ids`` (formation order) in processes of ``k`` UAVs (the last one may have fewer)."""
+    if k < 1:
+        raise ConfigError("--agents-per-process", str(k), "must be at least 1")
+    ids = [int(u) for u in ids]
+    return [tuple(ids[j:j + k]) for j in range(0, len(ids), k)]
 
 
 def _rule(rid: str, messages: Sequence[str], keys: Sequence[str],
@@ -71,9 +107,10 @@ def _rule(rid: str, messages: Sequence[str], keys: Sequence[str],
             "key_exprs": list(keys)}
 
 
-def acl(ids: Sequence[int], run: str = ALL_RUNS) -> dict[str, Any]:
+def acl(ids: Sequence[int], run: str = ALL_RUNS, groups: Sequence[Sequence[int]] = ()) -> dict[str, Any]:
     """The access control list of a mesh flying UAVs ``ids`` (run ``run``, ``*``: any):
-    default deny; each role is allowed exactly what its part of the protocol needs."""
+    default deny; each role is allowed exactly what its part of the protocol needs; a
+    group of several UAVs (a composed agent process) exactly what its UAVs' roles are."""
     p = f"swarm/{run}"
     rules = [
         # what any member receives: the router sends each only what it subscribed to,
@@ -100,7 +137,7 @@ def acl(ids: Sequence[int], run: str = ALL_RUNS) -> dict[str, Any]:
         _rule("uav-watch", ["declare_liveliness_subscriber", "liveliness_query"], [f"{p}/alive/**"]),
         _rule("uav-ask", ["query"], [f"{p}/world/config"]),
     ]
-    subjects = [{"id": r, "usernames": [r]} for r in roles(ids)]
+    subjects = [{"id": r, "usernames": [r]} for r in roles(ids, groups)]
     policies = [
         {"id": "world", "rules": ["receive", "world-put", "world-token", "world-config", "world-watch",
                                   "world-ask"], "subjects": ["world"]},
@@ -119,6 +156,13 @@ def acl(ids: Sequence[int], run: str = ALL_RUNS) -> dict[str, Any]:
         ]
         policies.append({"id": r, "rules": ["receive", "uav-read", "uav-watch", "uav-ask", f"{r}-put",
                                             f"{r}-token", f"{r}-own", f"{r}-faults"], "subjects": [r]})
+    for g in groups:
+        if len(g) < 2:
+            continue
+        own = [f"{uav_role(u)}-{what}" for u in g for what in ("put", "token", "own", "faults")]
+        r = group_role(g)
+        policies.append({"id": r, "rules": ["receive", "uav-read", "uav-watch", "uav-ask", *own],
+                         "subjects": [r]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
@@ -189,34 +233,42 @@ def client_fragment(ca_pem: bytes, user: str, password: str) -> dict[str, Any]:
                           "link": {"tls": {"root_ca_certificate_base64": base64.b64encode(ca_pem).decode()}}}}
 
 
-def router_fragment(dir: Path, ids: Sequence[int], run: str) -> dict[str, Any]:
+def router_fragment(dir: Path, ids: Sequence[int], run: str,
+                    groups: Sequence[Sequence[int]] = ()) -> dict[str, Any]:
     return {"transport": {"auth": {"usrpwd": {"dictionary_file": str(dir / "passwords.txt")}},
                           "link": {"tls": {"listen_certificate": str(dir / "router-cert.pem"),
                                            "listen_private_key": str(dir / "router-key.pem")}}},
-            "access_control": acl(ids, run), "low_pass_filter": size_filter(run)}
+            "access_control": acl(ids, run, groups), "low_pass_filter": size_filter(run)}
 
 
-def make_keys(dir: Path, f: Formation, *, run: str = ALL_RUNS, sans: Iterable[str] = ()) -> Path:
+def make_keys(dir: Path, f: Formation, *, run: str = ALL_RUNS, sans: Iterable[str] = (),
+              groups: Sequence[Sequence[int]] = ()) -> Path:
     """Write the key set of formation ``f`` (run ``run``) into ``dir`` (created 0700, or an
-    existing directory that holds no key set yet); returns ``dir``."""
+    existing directory that holds no key set yet); returns ``dir``. ``groups``: UAVs flown
+    by one composed agent process each, with a role of their own."""
     dir = Path(dir).resolve()
     if dir.exists() and not dir.is_dir():
         raise ConfigError(str(dir), "DIR", "exists and is not a directory")
     if (dir / "keys.json").exists():
         raise ConfigError(str(dir), "DIR", "already holds a key set: choose another directory")
+    groups = [tuple(int(u) for u in g) for g in groups]
+    for g in groups:
+        if not set(g) <= {int(u) for u in f.ids}:
+            raise ConfigError(str(dir), "groups", f"{list(g)} names UAVs not in formation {f.name}")
     try:
         dir.mkdir(mode=0o700, parents=True, exist_ok=True)
         os.chmod(dir, 0o700)
         ids = [int(u) for u in f.ids]
-        users = {r: secrets.token_hex(16) for r in roles(ids)}
+        users = {r: secrets.token_hex(16) for r in roles(ids, groups)}
         _private(dir / "passwords.txt", "".join(f"{u}:{pw}\n" for u, pw in users.items()))
         make_tls(dir, sans)
-        _private(dir / "router.json5", json.dumps(router_fragment(dir, ids, run), indent=1))
+        _private(dir / "router.json5", json.dumps(router_fragment(dir, ids, run, groups), indent=1))
         ca_pem = (dir / "ca.pem").read_bytes()
         for user, pw in users.items():
             _private(dir / f"{user}.json5", json.dumps(client_fragment(ca_pem, user, pw), indent=1))
         _private(dir / "keys.json", json.dumps({"format": KEYS_FORMAT, "formation": f.name, "ids": ids,
-                                                "run": run}, indent=1))
+                                                "run": run, "groups": [list(g) for g in groups if len(g) > 1]},
+                                               indent=1))
     except OSError as e:
         raise ConfigError(str(dir), "DIR", f"cannot write the key set: {e.strerror or e}") from None
     return dir

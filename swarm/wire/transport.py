@@ -488,6 +488,10 @@ class Mesh:
         self._entities.append(q)
         return q
 
+    def scope(self) -> MeshScope:
+        """What one of several agents of this process declares (:class:`MeshScope`)."""
+        return MeshScope(self)
+
     def close(self) -> None:
         self.inbox.closed = True
         for e in reversed(self._entities):
@@ -500,6 +504,26 @@ class Mesh:
             self.session.close()
         except Exception:
             log.debug("session close failed", exc_info=True)
+
+
+class MeshScope(Mesh):
+    """The part of a shared :class:`Mesh` one composed agent declares (``swarm agent --id
+    3,4,5``): the same session and inbox; :meth:`close` undeclares only its own
+    entities (its token goes: the world sees that UAV leave), never the session."""
+
+    def __init__(self, parent: Mesh) -> None:  # noqa: D107 - shares the parent's session
+        self.session = parent.session
+        self.keys = parent.keys
+        self.inbox = parent.inbox
+        self._entities = []
+
+    def close(self) -> None:
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
+        self._entities.clear()
 
 
 def get_replies(session: zenoh.Session, selector: str, timeout_s: float) -> list[tuple[bytes, str]]:
