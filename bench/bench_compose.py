@@ -1,0 +1,94 @@
+"""Composed agents (issue 12, part 2): realtime deep V runs of N UAVs (``v:K``) with one
+agent process per UAV and with K UAVs per process (``swarm run --agents-per-process K``),
+secured, world and router on the same 2 cores. Per run: the deadlines met over every
+UAV, the agents' CPU per UAV (each process's CPU over its stepping window, divided by its
+UAVs), RSS per process and per UAV, the world's CPU, the verdict.
+
+    PYTHONPATH=. python bench/bench_compose.py [--cases 21:1,21:7,21:21,51:17,51:51,101:25]
+
+Prints a markdown table and writes bench/results/compose.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.bench_runtime import env  # noqa: E402
+
+RESULTS = ROOT / "bench" / "results" / "compose.json"
+
+
+def one(tmp: Path, n: int, k: int, seconds: float) -> dict[str, Any]:
+    out = tmp / f"run-{n}-{k}"
+    cmd = [sys.executable, "-m", "swarm", "run", "v-straight", "--engine", "realtime", "--out", str(out),
+           "--no-figures", "--no-record", "--quiet", "--timeout-s", "180", "--agents-per-process", str(k),
+           "--set", f'formation="v:{(n - 1) // 2}"', "--set", f"duration_s={seconds:g}"]
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, env=env(), capture_output=True, text=True, timeout=seconds + 300)
+    wall = time.perf_counter() - t0
+    if not (out / "metrics.json").exists():
+        return {"n": n, "k": k, "ok": False, "error": p.stderr[-500:]}
+    m = json.loads((out / "metrics.json").read_text())
+    rt, ag = m["runtime"], m["runtime"]["agents"]
+    steps = sum(a["steps"] for a in ag.values())
+    miss = sum(a["deadline_misses"] for a in ag.values())
+    # a composed process's agents each report its CPU and RSS: one value per process
+    per_proc = [a["loop_cpu_pct"] for a in ag.values() if a.get("loop_cpu_pct") is not None]
+    rss = [a["rss_mb"] for a in ag.values()]
+    uavs_per_proc = [min(k, n - j) for j in range(0, n, k)]
+    met = 1.0 - miss / max(1, steps + miss)
+    return {"n": n, "k": k, "processes": len(uavs_per_proc), "reported": len(ag),
+            "deadlines_met": round(met, 5), "ok": met >= 0.99 and len(ag) == n,
+            "cpu_per_uav_pct": round(statistics.mean(per_proc) / k, 2) if per_proc else None,
+            "rss_per_process_mb": round(statistics.mean(rss), 1),
+            "rss_per_uav_mb": round(statistics.mean(rss) * len(uavs_per_proc) / n, 1),
+            "world_cpu_pct": round(100 * rt["world_cpu_s"] / max(rt["wall_s"], 1e-9), 1),
+            "verdict": m["verdict"]["status"], "wall_s": round(wall, 1)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--cases", default="21:1,21:7,21:21,51:17,51:51,101:25",
+                    help="comma-separated N:K (N UAVs, K per agent process)")
+    ap.add_argument("--seconds", type=float, default=15.0)
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench-compose-") as d:
+        for case in args.cases.split(","):
+            n, k = (int(x) for x in case.split(":"))
+            print(f"N={n} K={k} ...", flush=True)
+            rows.append(one(Path(d), n, k, args.seconds))
+            print(rows[-1], flush=True)
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps({"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "cpus": os.cpu_count(),
+                                   "rows": rows}, indent=2) + "\n")
+    print()
+    print("| UAVs | UAVs per process | processes | deadlines met | agent CPU per UAV | RSS per process / per UAV | "
+          "world CPU | verdict |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    for r in rows:
+        if "deadlines_met" not in r:
+            print(f"| {r['n']} | {r['k']} | - | run failed | | | | |")
+            continue
+        print(f"| {r['n']} | {r['k']} | {r['processes']} | {100 * r['deadlines_met']:.2f} % | "
+              f"{r['cpu_per_uav_pct']:.2f} % of a core | "
+              f"{r['rss_per_process_mb']:.0f} / {r['rss_per_uav_mb']:.1f} MiB | "
+              f"{r['world_cpu_pct']:.0f} % | {r['verdict']} |")
+    print(f"\nwritten: {RESULTS.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
