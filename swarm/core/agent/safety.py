@@ -37,6 +37,7 @@ in-process engine).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -270,7 +271,10 @@ class SafetyFilter:
             aa = float(a[0] * a[0] + a[1] * a[1])
             if aa <= 0.0:
                 continue
-            x = u_nom + (float(viol[j]) / aa) * a
+            scale = float(viol[j]) / aa
+            if not math.isfinite(scale):  # absurd inputs (a fuzzer's): Clarabel judges them
+                continue
+            x = u_nom + scale * a
             if not self._in_box(x):
                 continue
             if np.all(A @ x - b >= -ONE_CONSTRAINT_TOL * (1.0 + np.abs(b))):
