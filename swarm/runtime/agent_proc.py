@@ -47,11 +47,9 @@ class AgentOptions:
 class AgentShell:
     """Zenoh around an :class:`AgentNode`: subscribe, decode, feed, step, publish."""
 
-    def __init__(self, opts: AgentOptions, loop: asyncio.AbstractEventLoop, *,
-                 timer: SharedTimer | None = None) -> None:
+    def __init__(self, opts: AgentOptions, loop: asyncio.AbstractEventLoop) -> None:
         self.opts = opts
         self.loop = loop
-        self.timer = timer  # a composed process's one control timer (realtime)
         self.keys = Keys(opts.run)
         self.node: AgentNode | None = None
         self.mesh: Mesh | None = None
@@ -232,9 +230,7 @@ class AgentShell:
         while not self.finished.is_set():
             j += 1
             due = t0 + j * period
-            delay = due - loop.time()
-            if delay > 0:
-                await asyncio.sleep(delay)
+            await asyncio.sleep(max(0.0, due - loop.time()))  # yields also when behind
             woke = loop.time()
             if woke >= due + period:  # overslept whole periods: each one missed its deadline
                 skipped = int((woke - due) / period)
@@ -321,16 +317,11 @@ class AgentShell:
             mesh.token(keys.alive_uav(opts.uav))  # readiness: everything above is declared
             log.info("uav %d up (run %s, %s, leaders %s)", opts.uav, opts.run, node.engine,
                      list(node.leaders) or "-")
-            rt = None
-            if not node.lockstep:
-                if self.timer is not None:  # composed: the process's one timer steps it
-                    self.timer.add(self, node.s.control.rate_hz)
-                else:
-                    rt = loop.create_task(self._realtime_loop())
+            # composed agents each keep their own timer (one timer stepping all of a
+            # process's agents back to back was measured worse: the last ones miss)
+            rt = None if node.lockstep else loop.create_task(self._realtime_loop())
             watch = loop.create_task(self._watch_parent())
             await self.finished.wait()
-            if self.timer is not None:
-                self.timer.remove(self)
             for t in (rt, watch):
                 if t is not None:
                     t.cancel()
@@ -420,64 +411,12 @@ def run_agent(opts: AgentOptions) -> int:
         return 1
 
 
-class SharedTimer:
-    """One control timer for the realtime agents of a composed process: each period it
-    steps every agent that is up, in the group's order (one wake-up instead of one per
-    agent); a period the loop overslept is a deadline missed by each of them."""
-
-    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
-        self.loop = loop
-        self.shells: list[AgentShell] = []
-        self.task: asyncio.Task[None] | None = None
-
-    def add(self, shell: AgentShell, rate_hz: float) -> None:
-        self.shells.append(shell)
-        if self.task is None:
-            self.task = self.loop.create_task(self._run(1.0 / rate_hz))
-
-    def remove(self, shell: AgentShell) -> None:
-        if shell in self.shells:
-            self.shells.remove(shell)
-
-    async def _run(self, period: float) -> None:
-        loop = self.loop
-        t0 = loop.time()
-        j = 0
-        while True:
-            j += 1
-            due = t0 + j * period
-            delay = due - loop.time()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            woke = loop.time()
-            if woke >= due + period:
-                skipped = int((woke - due) / period)
-                for sh in self.shells:
-                    sh.deadline_misses += skipped
-                j += skipped
-                due = t0 + j * period
-            for sh in list(self.shells):
-                if not sh.finished.is_set():
-                    try:
-                        sh.realtime_step(due, period)
-                    except Exception as e:  # noqa: BLE001 - that agent leaves; the others fly on
-                        self.remove(sh)
-                        sh._on_handler_error(e)
-
-    async def close(self) -> None:
-        if self.task is not None:
-            self.task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self.task
-
-
 async def _amain_composed(group: Sequence[AgentOptions]) -> int:
     """Several agents on one session and one event loop: each its own node, keys, token
     and report; the exit status is the worst of theirs."""
     loop = asyncio.get_running_loop()
     o = group[0]
-    timer = SharedTimer(loop)
-    shells = [AgentShell(opts, loop, timer=timer) for opts in group]
+    shells = [AgentShell(opts, loop) for opts in group]
     mesh = Mesh.open(shells[0].keys, loop, connect=o.connect, lease_ms=o.lease_ms,
                      connect_timeout_ms=int(o.timeout_s * 1000), key=o.key)
 
@@ -500,7 +439,6 @@ async def _amain_composed(group: Sequence[AgentOptions]) -> int:
     try:
         status, sig = await until_signal(every())
     finally:
-        await timer.close()
         mesh.close()
     if sig:
         log.info("stopped by signal %d", sig)
