@@ -6,15 +6,13 @@ of a composed process losing all its UAVs (re-parenting takes over)."""
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 from pathlib import Path
 from typing import Any
 
 import pytest
 from conftest import child_env, start_router, stop, swarm_cmd
-from test_runtime import find_agent, inprocess_timeseries, metrics, start_run, swarm_run
+from test_runtime import fly_and_kill, inprocess_timeseries, metrics, swarm_run
 from test_security import K, Sink, until_heard
 from timeseries_util import assert_same_timeseries
 
@@ -137,21 +135,13 @@ def test_kill_9_of_a_composed_process_loses_its_uavs(tmp_path: Path, watch_facto
     and 4; 5, whose leader was 3, flies by 3's leader 1 (re-parenting) and ends in its slot
     (in-process with the same kills: 0.04 m; 18 m without re-parenting)."""
     out = tmp_path / "run"
-    launcher = start_run(out, "v-straight", "--engine", "realtime", "--agents-per-process", "2",
-                         "--set", "duration_s=14")
-    try:
-        victim, endpoint, run, key = find_agent(launcher, "3,4")  # type: ignore[arg-type]
-        watch_factory(endpoint, run, key).wait_tick(250)  # t = 5 s
-        os.kill(victim.pid, signal.SIGKILL)
-        _, stderr = launcher.communicate(timeout=120)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
+    rc, stderr = fly_and_kill(out, "v-straight", ["--engine", "realtime", "--agents-per-process", "2",
+                                                  "--set", "duration_s=14"], "3,4", 250, watch_factory)
     m = metrics(out)
     assert sorted(x["uav"] for x in m["lost"]) == [3, 4], m["lost"]
     assert any(e["uav"] == 5 and e["new"] == [1] for e in m["reparenting"]), m["reparenting"]
     assert m["uav"]["5"]["final_deviation_m"] < 0.5
-    assert launcher.returncode in (0, 1), stderr  # the verdict says UAVs were lost
+    assert rc in (0, 1), stderr  # the verdict says UAVs were lost
 
 
 # ------------------------------------------------------------------ bad input

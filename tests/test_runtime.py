@@ -79,6 +79,23 @@ def find_agent(launcher: subprocess.Popen[str], uav: int, timeout_s: float = 60.
         psutil.wait_procs([psutil.Process(launcher.pid)], timeout=0.05)
         waited += 0.05
 
+def fly_and_kill(out: Path, name: str, args: list[str], who: int | str, tick: int, watch_factory: Any,
+                 timeout_s: float = 120.0) -> tuple[int, str]:
+    """``swarm run name args`` into ``out``; SIGKILL the agent process of ``who`` (a UAV
+    id, or the ``--id`` of a composed process, ``"3,4"``) once the world has ticked
+    ``tick``; the launcher's exit status and stderr."""
+    launcher = start_run(out, name, *args)
+    try:
+        victim, endpoint, run, key = find_agent(launcher, who)  # type: ignore[arg-type]
+        watch_factory(endpoint, run, key).wait_tick(tick)
+        os.kill(victim.pid, signal.SIGKILL)
+        _, stderr = launcher.communicate(timeout=timeout_s)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    return launcher.returncode, stderr
+
+
 
 # ------------------------------------------------------------------ lockstep == in-process
 # Shortened so that each test stays well under a minute, but long enough that every
@@ -184,17 +201,9 @@ def test_kill_follower(engine: str, tmp_path: Path, watch_factory: Any, no_orpha
     # stop waiting for it
     dur = "16" if engine == "lockstep" else "10"
     out = tmp_path / "run"
-    launcher = start_run(out, "v-straight", "--engine", engine, "--set", f"duration_s={dur}")
-    try:
-        victim, endpoint, run, key = find_agent(launcher, 3)
-        watch = watch_factory(endpoint, run, key)
-        watch.wait_tick(250)  # t = 5 s
-        os.kill(victim.pid, signal.SIGKILL)
-        stdout, stderr = launcher.communicate(timeout=90)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
-    assert launcher.returncode == 0, stderr
+    rc, stderr = fly_and_kill(out, "v-straight", ["--engine", engine, "--set", f"duration_s={dur}"], 3,
+                              250, watch_factory, timeout_s=90)  # t = 5 s
+    assert rc == 0, stderr
     m = metrics(out)
     assert [x["uav"] for x in m["lost"]] == [3]
     assert 5.0 <= m["lost"][0]["t_s"] <= 7.0
@@ -602,18 +611,10 @@ def test_realtime_kill9_reparenting(reparent: bool, tmp_path: Path, watch_factor
     lost): with re-parenting 4 flies by 1 and ends in its slot; without, it follows 2's
     last state and ends far from it."""
     out = tmp_path / "run"
-    launcher = start_run(out, "v-straight", "--engine", "realtime", "--set", "duration_s=14",
-                         "--set", f"resilience.reparent={str(reparent).lower()}")
-    try:
-        victim, endpoint, run, key = find_agent(launcher, 2)
-        watch = watch_factory(endpoint, run, key)
-        watch.wait_tick(250)  # t = 5 s
-        os.kill(victim.pid, signal.SIGKILL)
-        stdout, stderr = launcher.communicate(timeout=120)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
-    assert launcher.returncode == 0, stderr
+    rc, stderr = fly_and_kill(out, "v-straight", ["--engine", "realtime", "--set", "duration_s=14", "--set",
+                                                  f"resilience.reparent={str(reparent).lower()}"],
+                              2, 250, watch_factory)  # t = 5 s
+    assert rc == 0, stderr
     m = metrics(out)
     assert [x["uav"] for x in m["lost"]] == [2]
     t_lost = m["lost"][0]["t_s"]
@@ -634,18 +635,9 @@ def test_realtime_kill9_of_the_root_hands_the_lead_to_2(tmp_path: Path, watch_fa
     """Realtime hexagon, the root's agent SIGKILLed at t = 5 s: 2 takes over the trajectory,
     3, 4 and 5 fly by it, and the six end in their slots, on the mission path."""
     out = tmp_path / "run"
-    launcher = start_run(out, "hex-straight", "--engine", "realtime", "--set", "duration_s=14",
-                         "--set", "obstacle=[]")
-    try:
-        victim, endpoint, run, key = find_agent(launcher, 1)
-        watch = watch_factory(endpoint, run, key)
-        watch.wait_tick(250)
-        os.kill(victim.pid, signal.SIGKILL)
-        stdout, stderr = launcher.communicate(timeout=120)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
-    assert launcher.returncode == 0, stderr
+    rc, stderr = fly_and_kill(out, "hex-straight", ["--engine", "realtime", "--set", "duration_s=14",
+                                                    "--set", "obstacle=[]"], 1, 250, watch_factory)
+    assert rc == 0, stderr
     m = metrics(out)
     assert [x["uav"] for x in m["lost"]] == [1]
     assert {(e["uav"], tuple(e["new"])) for e in m["reparenting"]} == {(2, ()), (3, (2,)), (4, (2,)),

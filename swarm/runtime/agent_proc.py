@@ -278,16 +278,11 @@ class AgentShell:
                            sum(drops.get("superseded", {}).values()))
 
     # ---- lifecycle
-    async def run(self, shared: Mesh | None = None) -> int:
-        """Fly this UAV to the end of the run; ``shared``: the session of a composed
-        process (several agents, :func:`run_agents`), which outlives this agent."""
+    async def run(self, shared: Mesh) -> int:
+        """Fly this UAV to the end of the run on the process's session ``shared`` (which
+        outlives it: :func:`run_agents`); what it declares is its own scope."""
         opts, keys, loop = self.opts, self.keys, self.loop
-        if shared is None:
-            mesh = Mesh.open(keys, loop, connect=opts.connect, lease_ms=opts.lease_ms,
-                             connect_timeout_ms=int(opts.timeout_s * 1000), key=opts.key)
-            mesh.inbox.on_error = self._on_handler_error
-        else:
-            mesh = shared.scope()
+        mesh = shared.scope()
         self.mesh = mesh
         try:
             mesh.watch_liveliness(keys.alive_world, self._on_world_alive)
@@ -345,10 +340,9 @@ class AgentShell:
                      dict(node.rejected) or "", rep.corrupted, rep.superseded)
             return 0
         finally:
-            # a composed agent's scope: its own subscriptions and token only (the world
-            # sees this UAV leave), the shared session stays for the others
-            if shared is not None:
-                self.node = None
+            # its own subscriptions and token only (the world sees this UAV leave); the
+            # session stays for the process's other agents
+            self.node = None
             mesh.close()
 
     async def _watch_parent(self) -> None:
@@ -391,36 +385,16 @@ def _rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-async def _amain(opts: AgentOptions) -> int:
-    shell = AgentShell(opts, asyncio.get_running_loop())
-    status, sig = await until_signal(shell.run())
-    if sig:
-        log.info("stopped by signal %d", sig)
-        return 128 + sig
-    assert status is not None
-    return status
-
-
-def run_agent(opts: AgentOptions) -> int:
-    """Run one agent to the end of the run; the exit status."""
-    die_with_parent()
-    try:
-        return asyncio.run(_amain(opts))
-    except (RuntimeFailure, ConnectionError) as e:
-        log.error("%s", e)
-        return 1
-
-
-async def _amain_composed(group: Sequence[AgentOptions]) -> int:
-    """Several agents on one session and one event loop: each its own node, keys, token
-    and report; the exit status is the worst of theirs."""
+async def _amain(group: Sequence[AgentOptions]) -> int:
+    """The agents of ``group`` on one session and one event loop (one, or several composed):
+    each its own node, keys, token and report; the exit status is the worst of theirs."""
     loop = asyncio.get_running_loop()
     o = group[0]
     shells = [AgentShell(opts, loop) for opts in group]
     mesh = Mesh.open(shells[0].keys, loop, connect=o.connect, lease_ms=o.lease_ms,
                      connect_timeout_ms=int(o.timeout_s * 1000), key=o.key)
 
-    def on_error(e: BaseException) -> None:  # a handler raised: which one is not known
+    def on_error(e: BaseException) -> None:  # a handler raised (of which agent is not known)
         for sh in shells:
             sh._on_handler_error(e)
 
@@ -428,9 +402,12 @@ async def _amain_composed(group: Sequence[AgentOptions]) -> int:
 
     async def one(sh: AgentShell) -> int:
         try:
-            return await sh.run(shared=mesh)
+            return await sh.run(mesh)
         except RuntimeFailure as e:
-            log.error("uav %d: %s", sh.opts.uav, e)
+            if len(shells) == 1:
+                log.error("%s", e)
+            else:
+                log.error("uav %d: %s", sh.opts.uav, e)
             return 1
 
     async def every() -> list[int]:
@@ -448,17 +425,20 @@ async def _amain_composed(group: Sequence[AgentOptions]) -> int:
 
 
 def run_agents(group: Sequence[AgentOptions]) -> int:
-    """Run the agents of ``group`` (one UAV each) in this process (composed, as ROS 2
-    composes nodes in one container): one zenoh session, one event loop; the world and
-    the protocol cannot tell them from one process each. The exit status."""
-    if len(group) == 1:
-        return run_agent(group[0])
+    """Run the agents of ``group`` (one UAV each) in this process: one zenoh session, one
+    event loop. Several are composed, as ROS 2 composes nodes in one container: the world
+    and the protocol cannot tell them from one process each. The exit status."""
     die_with_parent()
     try:
-        return asyncio.run(_amain_composed(group))
+        return asyncio.run(_amain(group))
     except (RuntimeFailure, ConnectionError) as e:
         log.error("%s", e)
         return 1
+
+
+def run_agent(opts: AgentOptions) -> int:
+    """Run one agent to the end of the run; the exit status."""
+    return run_agents([opts])
 
 
 __all__ = ["AgentOptions", "AgentShell", "run_agent", "run_agents"]
