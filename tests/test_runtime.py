@@ -534,20 +534,9 @@ def test_lockstep_process_fault_kill_and_restart(tmp_path: Path, no_orphans: Non
     assert (out / "logs" / "agent-4.1.log").exists()
     x, y = read_timeseries(ref), read_timeseries(out / "timeseries.csv")
     assert x.shape == y.shape
-    cols = TIMESERIES_COLUMNS
     # UAV 4's target and A while it is dead: the in-process engine still steps its batch
     # (its command zeroed), the runtime has no agent to ask (target = its position, A = 0)
-    uav_col = cols.index("uav") if "uav" in cols else None
-    t_col = cols.index("t_s")
-    dead = (x[:, t_col] >= 8.0 - 1e-9) & (x[:, t_col] < 12.0 - 1e-9)
-    if uav_col is not None:
-        dead &= x[:, uav_col] == 4
-    skip = {"target_x_m", "target_y_m", "tracking_error_m", "a_m"}
-    for j, c in enumerate(cols):
-        rows = ~dead if c in skip else np.ones(len(x), dtype=bool)
-        d = np.abs(x[rows, j] - y[rows, j])
-        d = np.where(np.isinf(x[rows, j]) & np.isinf(y[rows, j]), 0.0, d)
-        assert d.max(initial=0.0) <= 1e-9, (c, float(d.max()))
+    _compare_but_dead(x, y, 4, 8.0, 12.0)
     assert m["uav"]["4"]["final_deviation_m"] < 0.5  # re-converged
 
 
@@ -566,12 +555,14 @@ def test_realtime_process_fault_kill_and_restart(tmp_path: Path, no_orphans: Non
 
 
 # ------------------------------------------------------------------ re-parenting (issue 11, part 4)
-def _compare_but_dead(x: np.ndarray, y: np.ndarray, dead_uav: int, t0: float) -> None:
-    """Every column equal to 1e-9, but the dead UAV's target and A after its kill (the
-    in-process engine still steps its batch, the runtime has no agent to ask)."""
+def _compare_but_dead(x: np.ndarray, y: np.ndarray, dead_uav: int, t0: float,
+                      t1: float = math.inf) -> None:
+    """Every column equal to 1e-9, but the dead UAV's target and A from its kill at ``t0``
+    (to its restart at ``t1``): the in-process engine still steps its batch, the runtime
+    has no agent to ask."""
     cols = TIMESERIES_COLUMNS
     t_col, uav_col = cols.index("t_s"), cols.index("uav")
-    dead = (x[:, t_col] >= t0 - 1e-9) & (x[:, uav_col] == dead_uav)
+    dead = (x[:, t_col] >= t0 - 1e-9) & (x[:, t_col] < t1 - 1e-9) & (x[:, uav_col] == dead_uav)
     skip = {"target_x_m", "target_y_m", "tracking_error_m", "a_m"}
     for j, c in enumerate(cols):
         rows = ~dead if c in skip else np.ones(len(x), dtype=bool)
