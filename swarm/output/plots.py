@@ -66,6 +66,15 @@ TRACK_GID = "obstacle-track"  # gid of a moving obstacle's centre track
 MOVING_ALPHA = 0.55
 
 
+
+def run_label(r: RunResult) -> str:
+    """``formation, engine, seed`` of a run for a figure's title, and what is on beyond the
+    paper (the safety filter) or off (maintenance)."""
+    s = r.scenario
+    extra = (", safety filter on" if s.safety.enabled else "") + ("" if s.avoidance.maintenance
+                                                                 else ", no maintenance")
+    return f"{r.formation.name}, {r.engine}, seed {s.seed}{extra}"
+
 def path_style(i: int) -> tuple[str, str]:
     """Colour and line style of the path of the ``i``-th UAV."""
     n = len(PATH_COLOURS)
@@ -369,7 +378,7 @@ def trajectory_figure(r: RunResult, count: int = 5) -> Figure:
     ax.set_ylabel("y [m]")
     m = r.metrics
     conv = m.get("convergence_time_s")
-    ax.set_title(f"{r.scenario.name} ({f.name}, {r.engine}, seed {r.scenario.seed}): formation at "
+    ax.set_title(f"{r.scenario.name} ({run_label(r)}): formation at "
                  f"{len(ticks)} instants\nconverged {f'{conv:.2f} s' if conv is not None else 'never'}, "
                  f"collisions {m.get('collisions')}, avoiders {m.get('avoiders')}", fontsize=10)
     ax.grid(True, lw=0.3)
@@ -517,7 +526,7 @@ def errors_figure(r: RunResult) -> Figure:
     axes[-1, 0].set_xlabel("t [s]")
     scale = (f"panels scaled to the run after convergence ({conv:.2f} s)" if conv is not None
              else f"never converged; panels scaled to the run after {mc.settle_fallback_s:g} s")
-    fig.suptitle(f"{r.scenario.name} ({f.name}, seed {r.scenario.seed}): deviation per follower; {scale}",
+    fig.suptitle(f"{r.scenario.name} ({run_label(r)}): deviation per follower; {scale}",
                  fontsize=9)
     return fig
 
@@ -573,7 +582,7 @@ def clearance_figure(r: RunResult) -> Figure:
     ax.set_ylabel("clearance to the nearest obstacle [m]")
     ax.grid(True, lw=0.3)
     m = r.metrics
-    ax.set_title(f"{r.scenario.name} ({f.name}, {r.engine}, seed {r.scenario.seed}): clearance per UAV "
+    ax.set_title(f"{r.scenario.name} ({run_label(r)}): clearance per UAV "
                  f"(axes cut at {top:g} m, and round the time spent below it); obstacle contacts "
                  f"{m.get('obstacle_collisions')}",
                  fontsize=9)
