@@ -280,13 +280,14 @@ def test_rogue_publisher_is_dropped_and_counted(tmp_path: Path, watch_factory: A
     assert rej["unknown"] == 1
     assert m["lost"] == []
     # the run says what it saw: degraded (exit 0), by the rejected messages only
-    # every agent listens to the states of each UAV that can become its leader (its
-    # ancestors and layer 1: re-parenting, docs/ALGORITHM.md §15) and rejects the bad ones
+    # every agent listens to the states of each UAV one loss can make its leader (its
+    # leader, that one's leader, layer 1 if the root leads it: re-parenting,
+    # docs/ALGORITHM.md §15) and rejects the bad ones
     f = load_scenario("v-straight").flight_formation
-    listens = {u: set(potential_leaders(f, f.index(u))) for u in f.ids}
+    listens = {u: set(potential_leaders(f, f.index(u), 2)) for u in f.ids}
     per = len(rogue_payloads(1, "state"))
     heard = {u: per * len(listens[u] & {1, 2, 3}) for u in f.ids}
-    assert heard == {1: 0, 2: 2 * per, 3: 2 * per, 4: 3 * per, 5: 3 * per}
+    assert heard == {1: 0, 2: 2 * per, 3: 2 * per, 4: 2 * per, 5: 2 * per}
     total = sent["state"] + sent["cmd"] + 1 + sum(heard.values())
     assert m["verdict"] == {"status": "degraded",
                             "reasons": [f"{total} messages rejected as invalid (bound 0)"]}, m["verdict"]

@@ -3,6 +3,8 @@ back, what it drops. Whole runs in memory with the world core: tests/test_world_
 
 from __future__ import annotations
 
+import pytest
+
 from swarm.core.config import load_scenario
 from swarm.core.messages import ObstaclesMsg, StateMsg, TickMsg, WorldPose
 from swarm.runtime.agent_proc import AgentNode
@@ -118,26 +120,25 @@ def test_inbox_drain_yields_to_the_loop() -> None:
     assert order == ["a0", "a1", "a2", "timer", "b0"]
 
 
-def test_realtime_node_listens_near_and_subscribes_further_once_told() -> None:
-    """A realtime agent listens from the start to the leaders one loss can give it (its
-    leader and its leader's leader in a deep V), a lockstep one to every ancestor; once
-    the tick names its leader and that one's leader lost, the realtime agent asks to
-    listen to the next one up (re-parenting, docs/PROTOCOL.md)."""
+@pytest.mark.parametrize("engine", ["realtime", "lockstep"])
+def test_node_listens_near_and_further_after_each_reparenting(engine: str) -> None:
+    """An agent listens from the start to the leaders one loss can give it (its leader and
+    its leader's leader in a deep V), not to every ancestor; once a tick names its leader
+    lost it flies by the next one up and asks to listen to the one above that (the next
+    loss), and so on."""
     s = load_scenario("v-straight", ['formation="v:4"'])
     f = s.flight_formation
     deep = max(f.ids, key=lambda u: (f.layer[f.index(u)], u))  # the end of an arm, layer 4
     chain = [deep]
     while f.leaders[f.index(chain[-1])]:
         chain.append(f.leaders[f.index(chain[-1])][0])
-    parent, grand, great = chain[1], chain[2], chain[3]
-    rt = AgentNode(s, f, deep, engine="realtime")
-    assert set(rt.listen) == {parent, grand}
-    assert set(AgentNode(s, f, deep, engine="lockstep").listen) == set(chain[1:]) | {
-        u for u in f.ids if f.layer[f.index(u)] == 1}
-    rt.on_tick(TickMsg(0, 0.0))
-    assert rt.take_new_listens() == []
-    rt.on_tick(TickMsg(1, 0.02, (parent,)))  # one loss: the grandparent, already heard
-    assert rt.take_new_listens() == []
-    rt.on_tick(TickMsg(2, 0.04, (parent, grand)))
-    assert rt.take_new_listens() == [great]
-    assert rt.take_new_listens() == []  # once
+    parent, grand, great, top = chain[1], chain[2], chain[3], chain[4]
+    n = AgentNode(s, f, deep, engine=engine)
+    assert set(n.listen) == {parent, grand}
+    n.on_tick(TickMsg(0, 0.0))
+    assert n.take_new_listens() == []
+    n.on_tick(TickMsg(1, 0.02, (parent,)))  # flies by grand (already heard), listens to great
+    assert n.take_new_listens() == [great]
+    n.on_tick(TickMsg(2, 0.04, (parent, grand)))
+    assert n.take_new_listens() == [top]
+    assert n.take_new_listens() == []  # once

@@ -53,9 +53,10 @@ SEQ_WINDOW_S = 1.0  # realtime: a message at most this far ahead of the newest t
 MAX_LATENCY_US = 1e7  # a latency sample beyond 10 s comes from a bad clock stamp: not kept
 EPS_S = 1e-9
 MAX_HELD_OBSTACLE_SETS = 64
-# a realtime agent listens from the start to the ancestors at most this many links up (and
-# layer 1): every leader one loss can give it; a lockstep agent to all of them (exactness)
-REALTIME_LISTEN_DEPTH = 2
+# an agent listens from the start to the ancestors at most this many links up (and layer
+# 1 if the root leads it): every leader one loss can give it; after each re-parenting, to
+# those one more loss can give it (every ancestor would be O(N^2) states through the router)
+LISTEN_DEPTH = 2
 
 
 class Link(Protocol):
@@ -118,15 +119,15 @@ class AgentNode:
             dt_s=period if realtime and abs(period - s.dt_s) > 1e-12 else None)
         self.dt = s.dt_s
         own = tuple(sorted(set(f.leaders[self.index])))
-        # re-parenting (docs/PROTOCOL.md, "Re-parenting"): the agent listens to every UAV
-        # that can become its leader (realtime: every one a single loss can give it, and
-        # more once the tick's lists name them, :meth:`take_new_listens`), and passes a
-        # state on (through its link) only while the tick's lost and rejoining lists make
-        # its sender a leader
+        # re-parenting (docs/PROTOCOL.md, "Re-parenting"): the agent listens to the UAVs one
+        # loss can make its leaders (and, after each re-parenting, to those one more loss
+        # can: :meth:`take_new_listens`), and passes a state on (through its link) only
+        # while the tick's lost and rejoining lists make its sender a leader
         self.reparent = s.resilience.reparent
-        depth = None if self.lockstep else REALTIME_LISTEN_DEPTH
-        self.listen: tuple[int, ...] = potential_leaders(f, self.index, depth) if self.reparent else own
+        self.listen: tuple[int, ...] = potential_leaders(f, self.index, LISTEN_DEPTH) if self.reparent else own
         self._new_listens: list[int] = []
+        self._late: dict[int, int] = {}  # leaders listened to from tick k on (lockstep: see lockstep_ready)
+        self._layer1 = frozenset(int(f.ids[j]) for j in range(f.n) if f.layer[j] == 1)
         self._links = LinkCache(f)
         self._flown: Links = self._links.none  # what the batch flies
         self._announced: Links = self._links.none  # whose states pass on from this tick
@@ -209,20 +210,32 @@ class AgentNode:
             for iv in self._accept.get(lid, ()):
                 if iv[1] > k:
                     iv[1] = k
+        # listen, from now on, to every leader one more loss can give it under these links
+        for lid in sorted(self._near(links) - set(self.rx_seq)):
+            self.rx_seq[lid] = -1
+            self._new_listens.append(lid)
+            self._late[lid] = k
         for lid in sorted(now - was):
-            if lid not in self.rx_seq:  # realtime: a leader beyond what it listens to
-                self.rx_seq[lid] = -1
-                self._new_listens.append(lid)
             self._accept.setdefault(lid, []).append([k, math.inf])
             for msg, payload, at in sorted(self._held.pop(lid, []), key=lambda h: h[0].seq):
                 if msg.seq >= k:
                     self._transmit(msg, payload, at)
 
+    def _near(self, links: Links) -> set[int]:
+        """Ids of the UAVs one more loss can make leaders of this agent under ``links``:
+        its leaders, theirs, and layer 1 if the (acting) root leads it."""
+        mine = links.leaders[self.index]
+        out = set(mine)
+        for lid in mine:
+            out.update(links.leaders[self.f.index(lid)])
+        if self.f.ids[links.root] in mine:
+            out |= self._layer1
+        out.discard(self.uav)
+        return out
+
     def take_new_listens(self) -> list[int]:
-        """Leaders the newest tick gave this agent that it did not listen to (realtime:
-        beyond :data:`REALTIME_LISTEN_DEPTH`, after several losses): the shell subscribes
-        to their states; until the first arrives the agent waits for them as for any
-        leader."""
+        """UAVs to listen to from now on (after a re-parenting, those one more loss can
+        make its leaders): the shell subscribes to their states."""
         out, self._new_listens = self._new_listens, []
         return out
 
@@ -404,9 +417,13 @@ class AgentNode:
         if self.safety and k not in self._neighbors:
             return False
         lost = self.lost
-        # a leader lost at tick k-1 published no state of seq k-1 (restarted since: none yet)
+        # a leader lost at tick k-1 published no state of seq k-1 (restarted since: none yet);
+        # one listened to only since a re-parenting at this tick or the previous one (two
+        # losses at once: its state of seq k-1 may have been routed before the
+        # subscription) is not waited for until its first state arrives
         prev = self.prev_lost
         return all(self.rx_seq[lid] >= k - 1 or lid in lost or lid in prev
+                   or (self.rx_seq[lid] < 0 and self._late.get(lid, -2) >= k - 1)
                    for lid in self.leaders)
 
     def skip_to(self, seq: int) -> None:
