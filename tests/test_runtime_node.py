@@ -142,3 +142,39 @@ def test_node_listens_near_and_further_after_each_reparenting(engine: str) -> No
     n.on_tick(TickMsg(2, 0.04, (parent, grand)))
     assert n.take_new_listens() == [top]
     assert n.take_new_listens() == []  # once
+
+
+def test_lockstep_does_not_wait_for_a_leader_first_heard_at_a_double_loss() -> None:
+    """Two consecutive ancestors lost on one tick: the new leader (two links up) was not
+    listened to, so its state of seq k-1 may never come; the lockstep agent does not wait
+    for it until its first state arrives (docs/PROTOCOL.md, "Re-parenting"), but does wait
+    for a leader it always heard."""
+    s = load_scenario("v-straight", ['formation="v:4"'])
+    f = s.flight_formation
+    deep = max(f.ids, key=lambda u: (f.layer[f.index(u)], u))
+    chain = [deep]
+    while f.leaders[f.index(chain[-1])]:
+        chain.append(f.leaders[f.index(chain[-1])][0])
+    parent, grand, great = chain[1], chain[2], chain[3]
+    n = AgentNode(s, f, deep, engine="lockstep")
+    n.on_obstacles(ObstaclesMsg(deep, 0, 0.0, ()))
+    for k in range(3):
+        t = k * 0.02
+        lost = (parent, grand) if k >= 1 else ()
+        n.on_tick(TickMsg(k, t, lost))
+        n.on_pose(WorldPose(deep, k, t, -40.0, -40.0, 0.0, 0))
+        if k == 0:
+            n.on_leader_state(StateMsg(parent, 0, 0.0, -30.0, -30.0, 0.0, 0.0, 1), None, now=0.0)
+        assert n.lockstep_ready(), k  # k = 2 flies by `great`, never heard: not waited for
+        assert n.take_new_listens() == (sorted([great, chain[4]]) if k == 1 else [])
+        n.step_lockstep()
+    assert great in n.leaders
+    # once it has been heard, it is waited for like any leader
+    n.on_leader_state(StateMsg(great, 2, 0.04, 0.0, 0.0, 0.0, 0.0, 1), None, now=0.04)
+    n.on_tick(TickMsg(3, 0.06, (parent, grand)))
+    n.on_pose(WorldPose(deep, 3, 0.06, -40.0, -40.0, 0.0, 0))
+    assert n.lockstep_ready()
+    n.step_lockstep()
+    n.on_tick(TickMsg(4, 0.08, (parent, grand)))
+    n.on_pose(WorldPose(deep, 4, 0.08, -40.0, -40.0, 0.0, 0))
+    assert not n.lockstep_ready()  # seq 3 of `great` not here yet
