@@ -115,6 +115,24 @@ def test_lockstep_composed_equals_the_inprocess_engine(faults: list[str], tmp_pa
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_lockstep_301_uavs_in_7_processes_equals_the_inprocess_engine(tmp_path: Path,
+                                                                      no_orphans: None) -> None:
+    """Hundreds of UAVs on one host: a 301-UAV deep V in 7 processes of 50 flies through
+    every tick with every report (what each agent listens to grows linearly), equal to
+    the in-process engine."""
+    sets = ['formation="v:150"', "duration_s=1"]
+    ref, _ = inprocess_timeseries(tmp_path, "v-straight", sets)
+    out = tmp_path / "run"
+    res = swarm_run(out, "v-straight", "--engine", "lockstep", "--agents-per-process", "50",
+                    *[a for s in sets for a in ("--set", s)], timeout_s=220)
+    assert res.returncode == 0, res.stderr
+    m = metrics(out)
+    assert len(m["runtime"]["agents"]) == 301 and m["lost"] == [] and m["verdict"]["status"] == "ok"
+    assert_same_timeseries(ref, out / "timeseries.csv")
+
+
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_realtime_all_agents_in_one_process(tmp_path: Path, no_orphans: None) -> None:
     out = tmp_path / "run"

@@ -178,3 +178,12 @@ def test_lockstep_does_not_wait_for_a_leader_first_heard_at_a_double_loss() -> N
     n.on_tick(TickMsg(4, 0.08, (parent, grand)))
     n.on_pose(WorldPose(deep, 4, 0.08, -40.0, -40.0, 0.0, 0))
     assert not n.lockstep_ready()  # seq 3 of `great` not here yet
+
+
+def test_what_agents_listen_to_grows_linearly_with_the_formation() -> None:
+    """A deep V of 301 UAVs: at most 3 listened leaders per agent (every ancestor was
+    O(N^2) states through the router, 22,650 subscriptions here)."""
+    s = load_scenario("v-straight", ['formation="v:150"'])
+    f = s.flight_formation
+    total = sum(len(AgentNode(s, f, u, engine=e).listen) for u in f.ids[::10] for e in ("lockstep", "realtime"))
+    assert total <= 3 * 2 * len(f.ids[::10])
