@@ -44,7 +44,8 @@ polygon = st.fixed_dictionaries({"id": ids, "shape": st.just("polygon"),
                                  "vertices": st.sampled_from([TRIANGLE, PENTAGON, PENTAGON[::-1]]),
                                  "angle_rad": finite})
 motion = st.one_of(st.just({}),
-                   st.fixed_dictionaries({"velocity_mps": st.lists(finite, min_size=2, max_size=2)}),
+                   st.fixed_dictionaries({"velocity_mps": st.lists(st.floats(-700.0, 700.0), min_size=2,
+                                                                    max_size=2)}),
                    st.just({"path": [[0.0, 1.0, 2.0], [1.5, -3.0, 4.0], [7.0, 0.0, 0.0]]}))
 shapes = st.builds(lambda o, m: {**o, **m}, circle | rect | polygon, motion)
 obstacles = st.builds(ObstaclesMsg, uav=ids, seq=uint, t_s=finite,
@@ -213,6 +214,10 @@ def test_wrong_version_rejected(v: object) -> None:
       "path": [[0.0, 1.0], [1.0, 2.0, 2.0]]}, "obstacles[0].path[0]"),
     ({"id": 0, "shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0,
       "path": [[0.0, 1.0, 1.0]] * 1025}, "obstacles[0].path"),
+    ({"id": 0, "shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0,  # 2 km in 1 s
+      "path": [[0.0, 0.0, 0.0], [1.0, 2000.0, 0.0]]}, "obstacles[0].path"),
+    ({"id": 0, "shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0,
+      "velocity_mps": [0.0, -1001.0]}, "obstacles[0].velocity_mps"),
     ({"id": 0, "shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0, "velocity_mps": [1.0, 0.0],
       "path": [[0.0, 1.0, 1.0], [1.0, 2.0, 2.0]]}, "obstacles[0].path"),
     ({"id": 0, "shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0,

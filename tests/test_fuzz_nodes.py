@@ -34,6 +34,23 @@ modes = st.sampled_from([int(m) for m in Mode])
 pair = st.lists(floats, min_size=2, max_size=2)
 pos_pair = st.lists(st.floats(1e-300, MAX_ABS), min_size=2, max_size=2)
 PENTAGON = [[3.0, 0.0], [0.9, 2.9], [-2.4, 1.8], [-2.4, -1.8], [0.9, -2.9]]
+velocity = st.lists(st.floats(-700.0, 700.0), min_size=2, max_size=2)  # <= 1000 m/s (the codec's bound)
+
+
+def slow_path(points: list[tuple[float, float, float]]) -> list[list[float]]:
+    """Sorted points made a path the codec accepts: each segment no faster than 900 m/s
+    (its direction kept), so anywhere in space and time but at most the codec's speed."""
+    pts = sorted(points)
+    out = [list(pts[0])]
+    for t, x, y in pts[1:]:
+        t0, x0, y0 = out[-1]
+        dx, dy = x - x0, y - y0
+        d = math.hypot(dx, dy)
+        k = min(1.0, 900.0 * (t - t0) / d) if d > 0 else 1.0
+        out.append([t, min(MAX_ABS, max(-MAX_ABS, x0 + k * dx)), min(MAX_ABS, max(-MAX_ABS, y0 + k * dy))])
+    return out
+
+
 obstacle = st.one_of(
     st.fixed_dictionaries({"id": uints, "shape": st.just("circle"), "center": pair,
                            "radius_m": st.floats(1e-300, MAX_ABS)}),
@@ -41,12 +58,11 @@ obstacle = st.one_of(
                            "angle_rad": floats}),
     st.fixed_dictionaries({"id": uints, "shape": st.just("polygon"), "center": pair,
                            "vertices": st.floats(1e-3, 1e6).map(lambda k: [[k * x, k * y] for x, y in PENTAGON]),
-                           "angle_rad": floats, "velocity_mps": pair}),
+                           "angle_rad": floats, "velocity_mps": velocity}),
     st.fixed_dictionaries({"id": uints, "shape": st.just("circle"), "center": pair,
                            "radius_m": st.floats(1e-300, MAX_ABS),
                            "path": st.lists(st.tuples(st.floats(0.0, MAX_ABS), floats, floats), min_size=2,
-                                            max_size=4, unique_by=lambda p: p[0]).map(
-                               lambda p: [list(q) for q in sorted(p)])}))
+                                            max_size=4, unique_by=lambda p: p[0]).map(slow_path)}))
 
 
 def fields(kind: str, uav: Any = None) -> st.SearchStrategy[dict[str, Any]]:

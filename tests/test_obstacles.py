@@ -277,6 +277,8 @@ BASE = 'name = "x"\nformation = "v"\nduration_s = 1.0\n[[obstacle]]\n'
     ('path = [[0.0, 1.0, 1.0], [1.0, 2.0, 2.0]]\nvelocity_mps = [1.0, 0.0]\n', "obstacle[0].path",
      "not both"),
     ('velocity_mps = [1.0, nan]\n', "obstacle[0].velocity_mps", "finite"),
+    ('velocity_mps = [1000.0, 1.0]\n', "obstacle[0].velocity_mps", "at most 1000 m/s"),
+    ('path = [[0.0, 0.0, 0.0], [1e-3, 2.0, 0.0]]\n', "obstacle[0].path", "faster than 1000 m/s"),
     ('spin_radps = 1.0\n', "obstacle[0].spin_radps", "unknown key"),
 ])
 def test_bad_obstacle_keys_one_line_exit_2(body: str, key: str, why: str, tmp_path: Path,

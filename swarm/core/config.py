@@ -29,6 +29,7 @@ from swarm.core.obstacles import (
     path_at,
     path_problem,
     polygon_problem,
+    velocity_problem,
 )
 
 
@@ -372,6 +373,9 @@ def _validate_obstacle(src: str, key: str, o: ObstacleConfig) -> None:
     elif verts:
         raise ConfigError(src, f"{key}.vertices", f"only for shape = \"polygon\" (this is a {o.shape})")
     o.vertices = verts
+    why = velocity_problem(o.velocity_mps)
+    if why is not None:
+        raise ConfigError(src, f"{key}.velocity_mps", why)
     path = _points(src, f"{key}.path", o.path, 3, "[t_s, x, y] points")
     if path:
         why = path_problem(path)

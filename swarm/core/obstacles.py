@@ -277,9 +277,22 @@ def _segments_cross(a: tuple[float, float], b: tuple[float, float], c: tuple[flo
 
 
 # ------------------------------------------------------------------ paths
+MAX_OBSTACLE_SPEED_MPS = 1000.0  # faster is no obstacle a UAV can see coming: refused
+
+
+def velocity_problem(v: Sequence[float]) -> str | None:
+    """Why ``[vx, vy]`` is not an obstacle's velocity (None if it is): faster than
+    :data:`MAX_OBSTACLE_SPEED_MPS`."""
+    speed = math.hypot(float(v[0]), float(v[1]))
+    if not speed <= MAX_OBSTACLE_SPEED_MPS:
+        return f"at most {MAX_OBSTACLE_SPEED_MPS:g} m/s, got {speed:.6g}"
+    return None
+
+
 def path_problem(path: Sequence[Sequence[float]]) -> str | None:
     """Why ``path`` [[t_s, x, y], ...] is not a valid path (None if it is): fewer than 2
-    or more than :data:`MAX_PATH_POINTS` points, a negative or non-increasing time."""
+    or more than :data:`MAX_PATH_POINTS` points, a negative or non-increasing time, a
+    segment faster than :data:`MAX_OBSTACLE_SPEED_MPS`."""
     n = len(path)
     if n < 2:
         return f"a path needs at least 2 points [t_s, x, y], got {n}"
@@ -290,6 +303,11 @@ def path_problem(path: Sequence[Sequence[float]]) -> str | None:
     for i in range(1, n):
         if not path[i][0] > path[i - 1][0]:
             return f"times must increase, point {i} has t = {path[i][0]!r} after {path[i - 1][0]!r}"
+        dt = path[i][0] - path[i - 1][0]
+        step = math.hypot(path[i][1] - path[i - 1][1], path[i][2] - path[i - 1][2])
+        if not step <= MAX_OBSTACLE_SPEED_MPS * dt:
+            return (f"segment {i - 1}-{i} is faster than {MAX_OBSTACLE_SPEED_MPS:g} m/s "
+                    f"({step:.6g} m in {dt:.6g} s)")
     return None
 
 

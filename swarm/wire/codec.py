@@ -37,7 +37,7 @@ from swarm.core.messages import (
     TickMsg,
     WorldPose,
 )
-from swarm.core.obstacles import MAX_PATH_POINTS, MAX_VERTICES, path_problem, polygon_problem
+from swarm.core.obstacles import MAX_PATH_POINTS, MAX_VERTICES, path_problem, polygon_problem, velocity_problem
 
 SCHEMA_VERSION = 4  # 3: neighbors, cmd.safety; 4: obstacle motion, tick.rejoining
 MAX_ITEMS = 4096  # longest list (obstacles, ids, samples) accepted
@@ -198,6 +198,9 @@ def _obstacles(kind: str, name: str, v: Any) -> tuple[dict[str, Any], ...]:
             raise DecodeError(kind, f"{f}.path", "velocity_mps or path, not both")
         if "velocity_mps" in o:
             d["velocity_mps"] = _pair(kind, f"{f}.velocity_mps", o["velocity_mps"])
+            why = velocity_problem(d["velocity_mps"])
+            if why is not None:
+                raise DecodeError(kind, f"{f}.velocity_mps", why)
         if "path" in o:
             path = _points(kind, f"{f}.path", o["path"], 3, 2, MAX_PATH_POINTS)
             why = path_problem(path)
