@@ -531,12 +531,16 @@ def errors_figure(r: RunResult) -> Figure:
     return fig
 
 
-def plot_errors(r: RunResult, path: Path) -> Figure:
-    """Write the errors figure to ``path``; returns the (closed) figure."""
-    fig = errors_figure(r)
+def _written(fig: Figure, path: Path) -> Figure:
+    """Save ``fig`` to ``path`` and close it; returns it."""
     fig.savefig(path)
     plt.close(fig)
     return fig
+
+
+def plot_errors(r: RunResult, path: Path) -> Figure:
+    """Write the errors figure to ``path``; returns the (closed) figure."""
+    return _written(errors_figure(r), path)
 
 
 # ---------------------------------------------------------------------------------------
@@ -592,7 +596,4 @@ def clearance_figure(r: RunResult) -> Figure:
 
 def plot_clearance(r: RunResult, path: Path) -> Figure:
     """Write the clearance figure to ``path``; returns the (closed) figure."""
-    fig = clearance_figure(r)
-    fig.savefig(path)
-    plt.close(fig)
-    return fig
+    return _written(clearance_figure(r), path)

@@ -162,7 +162,7 @@ class AgentShell:
                 return
             if node.on_tick(msg):
                 self._republish()
-            for lid in node.take_new_listens():  # realtime, after several losses
+            for lid in node.take_new_listens():  # after a re-parenting: the next loss's leaders
                 self._listen(node, lid)
             if node.done:
                 self.finished.set()

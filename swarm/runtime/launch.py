@@ -47,7 +47,7 @@ from swarm.runtime.commands import resolved_scenario_file
 from swarm.runtime.lifecycle import PARENT_ENV
 from swarm.runtime.world_proc import EXIT_OUTPUT
 from swarm.wire.codec import decode
-from swarm.wire.keys import ALL_RUNS, group_ids, group_role, load_key, make_keys, uav_role
+from swarm.wire.keys import ALL_RUNS, group_ids, group_role, load_key, make_keys
 from swarm.wire.transport import Keys, Mesh
 from world.sim import n_ticks
 
@@ -87,7 +87,7 @@ class Launch:
     up: set[str] = field(default_factory=set)  # "world", "uav 3", ...
     lost: set[str] = field(default_factory=set)  # tokens gone while the world ran
     world_done: bool = False
-    agent_args: Any = None  # uid -> the argv of `swarm agent --id uid ...` (restarts)
+    agent_args: Any = None  # (uid,) -> the argv of `swarm agent --id uid ...` (restarts)
     plan: list[tuple[int, str, int]] = field(default_factory=list)  # process faults left: (tick, op, uav)
     slack_ticks: int = 0  # a request may come this many ticks before the newest tick seen
     tick_seen: int = -1  # the newest world tick seen
@@ -180,7 +180,7 @@ class Launch:
                 if self.agent_args is None:
                     raise RuntimeFailure("no agent command to restart with")
                 n = sum(1 for c in self.children if c.role == "agent" and c.uav == uid)
-                await self.spawn(f"agent-{uid}.{n}", "agent", self.agent_args(uid), uav=uid)
+                await self.spawn(f"agent-{uid}.{n}", "agent", self.agent_args((uid,)), uav=uid)
                 log.warning("agent-%d restarted (process fault): logs/agent-%d.%d.log", uid, uid, n)
         except Exception as e:  # noqa: BLE001 - reported to the world, which goes on
             log.exception("process fault %s %d failed", op, uid)
@@ -413,20 +413,16 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
             await launch.spawn("world", "world", wargs)
             if rerun is not None:
                 await _start_monitor(launch, endpoint, rerun, tmp, deadline, key_arg("monitor"))
-            def agent_args(uid: int) -> list[str]:
-                return ["agent", "--id", str(uid), "--connect", endpoint, "--run", run,
-                        "--timeout-s", f"{timeout_s + 5:g}", *key_arg(uav_role(uid))]
+            def agent_args(g: tuple[int, ...]) -> list[str]:
+                """``swarm agent`` for UAVs ``g`` (several: composed, with the group's role)."""
+                return ["agent", "--id", ",".join(str(u) for u in g), "--connect", endpoint, "--run", run,
+                        "--timeout-s", f"{timeout_s + 5:g}", *key_arg(group_role(g))]
 
             launch.agent_args = agent_args
             mesh.queryable(keys.launcher_all, launch.on_process_query)
             for g in groups or [(int(u),) for u in f.ids]:
-                if len(g) == 1:
-                    await launch.spawn(f"agent-{g[0]}", "agent", agent_args(g[0]), uav=g[0])
-                else:  # composed: one process, several agents (its own role on a secured run)
-                    ids = ",".join(str(u) for u in g)
-                    await launch.spawn(group_role(g).replace("uavs-", "agents-"), "agent",
-                                       ["agent", "--id", ids, "--connect", endpoint, "--run", run,
-                                        "--timeout-s", f"{timeout_s + 5:g}", *key_arg(group_role(g))])
+                name = f"agent-{g[0]}" if len(g) == 1 else group_role(g).replace("uavs-", "agents-")
+                await launch.spawn(name, "agent", agent_args(g), uav=g[0] if len(g) == 1 else None)
             await _wait_up(launch, f.ids, deadline)
             await _wait_world(launch, s, engine, out)
             await _wait_agents(launch)

@@ -492,14 +492,18 @@ class Mesh:
         """What one of several agents of this process declares (:class:`MeshScope`)."""
         return MeshScope(self)
 
-    def close(self) -> None:
-        self.inbox.closed = True
+    def _undeclare(self) -> None:
+        """Undeclare what was declared here, newest first."""
         for e in reversed(self._entities):
             try:
                 e.undeclare()
             except Exception:  # already gone with a broken session
                 log.debug("undeclare failed", exc_info=True)
         self._entities.clear()
+
+    def close(self) -> None:
+        self.inbox.closed = True
+        self._undeclare()
         try:
             self.session.close()
         except Exception:
@@ -518,12 +522,7 @@ class MeshScope(Mesh):
         self._entities = []
 
     def close(self) -> None:
-        for e in reversed(self._entities):
-            try:
-                e.undeclare()
-            except Exception:
-                log.debug("undeclare failed", exc_info=True)
-        self._entities.clear()
+        self._undeclare()
 
 
 def get_replies(session: zenoh.Session, selector: str, timeout_s: float) -> list[tuple[bytes, str]]:
