@@ -8,6 +8,7 @@ import json
 import math
 import subprocess
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from timeseries_util import assert_same_timeseries
 
+from swarm.core.agent import safety as safety_mod
 from swarm.core.agent.safety import (
     FALLBACK,
     FILTERED,
@@ -23,7 +25,6 @@ from swarm.core.agent.safety import (
     Neighbors,
     SafetyFilter,
     SafetyParams,
-    obstacle_gradient,
 )
 from swarm.core.config import load_scenario
 from swarm.core.obstacles import ObstacleSet
@@ -78,19 +79,44 @@ SHAPES = [
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.tuples(st.floats(-20, 20), st.floats(-20, 20)), min_size=1, max_size=8))
-def test_obstacle_gradient_components_are_at_most_one(pts: list[tuple[float, float]]) -> None:
-    """What the filter's screen of far obstacles rests on (it skips the gradient while
-    gamma_o (c - d_safe) >= |w_x| + |w_y|): every component of the central-difference
-    gradient of a clearance, inside the obstacles, on their edges and corners included, is
-    at most 1 in magnitude (to the 1e-6 the screen allows)."""
+def test_clearance_gradient_is_the_clearance_and_its_derivative(pts: list[tuple[float, float]]) -> None:
+    """The filter's obstacle rows: ``clearance_gradient`` gives :meth:`clearance` bit for
+    bit, a unit gradient everywhere (inside, on edges and corners included), and the
+    derivative of the clearance (central differences, 1e-6 m) wherever the clearance is
+    smooth there (away from a kink: the two one-sided differences agree)."""
     obs = ObstacleSet.from_dicts(SHAPES)
-    g = obstacle_gradient(obs, np.array(pts, dtype=float))
-    assert np.all(np.abs(g) <= 1.0 + 1e-6)
+    p = np.array(pts, dtype=float)
+    cl, g = obs.clearance_gradient(p)
+    assert np.array_equal(cl, obs.clearance(p))
+    np.testing.assert_allclose(np.hypot(g[..., 0], g[..., 1]), 1.0, atol=1e-12)
+    h = 1e-6
+    for a, e in enumerate(np.eye(2)):
+        fwd = (obs.clearance(p + h * e) - cl) / h
+        bwd = (cl - obs.clearance(p - h * e)) / h
+        smooth = np.abs(fwd - bwd) < 1e-4
+        np.testing.assert_allclose(g[..., a][smooth], (0.5 * (fwd + bwd))[smooth], atol=1e-4)
+
+
+def test_clearance_gradient_by_hand() -> None:
+    """A circle of radius 1 at the origin and a 4 x 2 rect at (10, 0) turned 90 degrees
+    (it spans x in [9, 11], y in [-2, 2]): at (3, 4), 4 m outside the circle, the gradient
+    is (0.6, 0.8); at (10.5, 0), inside the rect 0.5 m from its side x = 11, the outward
+    normal (1, 0); at (12, 3), past its corner (11, 2), the unit vector from the corner."""
+    obs = ObstacleSet.from_dicts([
+        {"shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0},
+        {"shape": "rect", "center": [10.0, 0.0], "size": [4.0, 2.0], "angle_rad": math.pi / 2}])
+    cl, g = obs.clearance_gradient(np.array([[3.0, 4.0], [10.5, 0.0], [12.0, 3.0]]))
+    assert cl[0, 0] == pytest.approx(4.0, abs=1e-12)
+    np.testing.assert_allclose(g[0, 0], [0.6, 0.8], atol=1e-12)
+    assert cl[1, 1] == pytest.approx(-0.5, abs=1e-12)
+    np.testing.assert_allclose(g[1, 1], [1.0, 0.0], atol=1e-12)
+    assert cl[2, 1] == pytest.approx(math.sqrt(2.0), abs=1e-12)
+    np.testing.assert_allclose(g[2, 1], [1.0 / math.sqrt(2.0)] * 2, atol=1e-12)
 
 
 def test_far_obstacles_need_no_gradient_and_change_nothing() -> None:
     """Members far from every obstacle keep the law's command bit for bit, and one near
-    is filtered as if alone (the screen drops the far members, not the near one)."""
+    is filtered as if alone."""
     obs = ObstacleSet.from_dicts([{"shape": "circle", "center": [5.0, 0.0], "radius_m": 1.0}])
     f = SafetyFilter(3, P)
     p = np.array([[0.0, 0.0], [0.0, 60.0], [80.0, -40.0]])
@@ -180,24 +206,55 @@ def test_infeasible_box_falls_back_and_counts() -> None:
     assert cmd[0] == pytest.approx(-3.0, abs=1e-3) and -4.0 - 1e-9 <= cmd[1] <= 4.0 + 1e-9
 
 
-def test_same_member_same_command_in_a_batch_of_one_and_of_all() -> None:
-    rng = np.random.default_rng(3)
-    n = 12
-    p = rng.uniform(-4, 4, (n, 2))
+def _random_case(n: int, seed: int, with_obs: bool, all_sense: bool) -> tuple[Any, ...]:
+    """Members within a few metres of each other, commands and sensed velocities, and
+    (with_obs) the three shapes of SHAPES moving among them, sensed by a random mask."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-6, 6, (n, 2)) * math.sqrt(n / 4)
     psi = rng.uniform(-math.pi, math.pi, n)
     u = np.column_stack([rng.uniform(-3, 8, n), rng.uniform(-4, 4, n), rng.uniform(-1, 1, n)])
     v = rng.uniform(-3, 3, (n, 2))
-    sensor = NeighborSensor(n, 5.0)
-    i, j = sensor.sense(p)
+    obs, sensed = NO_OBS, None
+    if with_obs:
+        obs = ObstacleSet.from_dicts([dict(d, center=(np.array(d["center"]) * 0.6).tolist(),
+                                           velocity_mps=rng.uniform(-2, 2, 2).tolist()) for d in SHAPES])
+        if not all_sense:
+            sensed = rng.random((n, obs.m)) < 0.7
+    return p, psi, u, v, obs, sensed
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(2, 80), seed=st.integers(0, 2**31 - 1), with_obs=st.booleans(),
+       all_sense=st.booleans())
+def test_same_member_same_command_in_a_batch_of_one_and_of_all(n: int, seed: int, with_obs: bool,
+                                                                all_sense: bool) -> None:
+    """A member gets the same command, bit for bit, filtered in a batch of one (the
+    runtime's agents: the screen in Python floats) as in a batch of all (the in-process
+    engine: on arrays above SCALAR_ROWS rows), among random neighbours and obstacles of
+    every shape, moving, with random sensed masks."""
+    p, psi, u, v, obs, sensed = _random_case(n, seed, with_obs, all_sense)
+    i, j = NeighborSensor(n, 5.0).sense(p)
     all_u = u.copy()
-    status = SafetyFilter(n, P).apply(p, psi, all_u, Neighbors(i, p[j], v[j]), NO_OBS, None)
-    assert (status > 0).sum() >= 3  # the case does constrain several
+    status = SafetyFilter(n, P).apply(p, psi, all_u, Neighbors(i, p[j], v[j]), obs, sensed)
     for r in range(n):
         js = j[i == r]
         one_u = u[r:r + 1].copy()
-        SafetyFilter(1, P).apply(p[r:r + 1], psi[r:r + 1], one_u,
-                                 Neighbors(np.zeros(js.size, dtype=int), p[js], v[js]), NO_OBS, None)
+        one = SafetyFilter(1, P).apply(p[r:r + 1], psi[r:r + 1], one_u,
+                                       Neighbors(np.zeros(js.size, dtype=int), p[js], v[js]), obs,
+                                       None if sensed is None else sensed[r:r + 1])
         assert one_u[0].tolist() == all_u[r].tolist()
+        assert one[0] == status[r]
+
+
+@pytest.mark.parametrize("with_obs", [False, True])
+def test_random_cases_constrain_many_members(with_obs: bool) -> None:
+    """The cases of the test above are not between unfiltered commands: at 80 members (the
+    batch of all on arrays) a good share is filtered, with and without obstacles."""
+    p, psi, u, v, obs, sensed = _random_case(80, 5, with_obs, False)
+    i, j = NeighborSensor(80, 5.0).sense(p)
+    assert 80 + i.size + 80 * obs.m > safety_mod.SCALAR_ROWS
+    status = SafetyFilter(80, P).apply(p, psi, u, Neighbors(i, p[j], v[j]), obs, sensed)
+    assert (status > 0).sum() >= 15
 
 
 # ------------------------------------------------------------------ neighbour sensing

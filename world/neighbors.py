@@ -30,6 +30,7 @@ class NeighborSensor:
         self._built_at: Array | None = None
         self._cand = np.zeros((0, 2), dtype=np.int64)
         self.rebuilds = 0
+        self._last: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         if n < SMALL_N:
             iu = np.triu_indices(n, 1)
             self._cand = np.stack(iu, -1).astype(np.int64)
@@ -58,8 +59,14 @@ class NeighborSensor:
             e = np.zeros(0, dtype=np.int64)
             return e, e
         d = p[c[:, 0]] - p[c[:, 1]]
-        near = c[d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= self._r2]
+        within = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= self._r2
+        last = self._last
+        if last is not None and last[0] is c and np.array_equal(last[1], within):
+            return last[2], last[3]  # the same pairs as last tick (a formation in flight)
+        near = c[within]
         i = np.concatenate([near[:, 0], near[:, 1]])
         j = np.concatenate([near[:, 1], near[:, 0]])
         order = np.lexsort((j, i))
-        return i[order], j[order]
+        i, j = i[order], j[order]
+        self._last = (c, within, i, j)
+        return i, j

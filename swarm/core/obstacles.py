@@ -35,6 +35,7 @@ import numpy as np
 from swarm.core.geometry import Array
 
 _ZERO = np.array(0.0)  # numpy mixes 0-d arrays with arrays faster than Python floats
+_ONE = np.array(1.0)
 CIRCLE, RECT, POLYGON = 0, 1, 2
 SHAPES = ("circle", "rect", "polygon")
 MAX_VERTICES = 64  # a polygon has at most this many vertices (config and wire)
@@ -147,6 +148,42 @@ class ObstacleSet:
             out[:, g.poly] = self._poly_clearance(p, g)
         return out
 
+    def clearance_gradient(self, p: Array) -> tuple[Array, Array]:
+        """:meth:`clearance` (N, M) of points p (N, 2) and its gradient (N, M, 2) in closed
+        form: the unit vector from the nearest surface point to p (outside), the outward
+        normal of the nearest side (inside), so every component is at most 1 in magnitude.
+        Where the clearance has a kink (a point equidistant from two sides inside a rect,
+        the centre of a circle) the gradient is one of the one-sided ones."""
+        g = self._shapes
+        if g.all_circles:
+            return self._circle_gradient(p, g)
+        if g.all_rects:
+            return self._rect_gradient(p, g)
+        cl = np.empty((p.shape[0], self.m))
+        gr = np.empty((p.shape[0], self.m, 2))
+        for cols, fn in ((g.circ, self._circle_gradient), (g.rect, self._rect_gradient),
+                         (g.poly, self._poly_gradient)):
+            if cols.size:
+                cl[:, cols], gr[:, cols] = fn(p, g)
+        return cl, gr
+
+    @cached_property
+    def screen_items(self) -> list[tuple[int, float, float, float, float, float, float, float, float]]:
+        """Per obstacle, what :func:`clearance_lower_bound` needs, in Python floats: (kind,
+        centre x, y, cos and sin of the angle, then radius and 0 for a circle, half sizes
+        for a rect, bounding radius and 0 for a polygon, then velocity x, y)."""
+        out = []
+        bound = self.bound_radius()
+        for m in range(self.m):
+            k = int(self.kind[m])
+            a, b = ((float(self.radius[m]), 0.0) if k == CIRCLE else
+                    (float(self.half[m, 0]), float(self.half[m, 1])) if k == RECT else
+                    (float(bound[m]), 0.0))
+            out.append((k, float(self.center[m, 0]), float(self.center[m, 1]),
+                        math.cos(float(self.angle[m])), math.sin(float(self.angle[m])), a, b,
+                        float(self.velocity[m, 0]), float(self.velocity[m, 1])))
+        return out
+
     @cached_property
     def _shapes(self) -> _Shapes:
         return _Shapes(self)
@@ -177,6 +214,74 @@ class ObstacleSet:
         return np.where(inside, -dist, dist)
 
 
+    @staticmethod
+    def _circle_gradient(p: Array, g: _Shapes) -> tuple[Array, Array]:
+        d = p[:, None, :] - g.c_center[None, :, :]
+        r = np.hypot(d[..., 0], d[..., 1])
+        at = r == _ZERO  # the centre: any direction is the gradient; +x
+        grad = d / np.where(at, _ONE, r)[..., None]
+        if at.any():
+            grad[at] = (1.0, 0.0)
+        return r - g.c_radius, grad
+
+    @staticmethod
+    def _rect_gradient(p: Array, g: _Shapes) -> tuple[Array, Array]:
+        d = p[:, None, :] - g.r_center[None, :, :]
+        loc = d[..., 0:1] * g.r_ax + d[..., 1:2] * g.r_ay  # box-frame (lx, ly), (N, Mr, 2)
+        lxy = np.abs(loc) - g.r_half
+        out_xy = np.maximum(lxy, _ZERO)
+        lx, ly = lxy[..., 0], lxy[..., 1]
+        outside = np.hypot(out_xy[..., 0], out_xy[..., 1])
+        cl = outside + np.minimum(np.maximum(lx, ly), _ZERO)
+        # outside: the unit vector from the nearest boundary point; inside: the normal of
+        # the nearest side (x if tied); its sign is the side's
+        is_out = outside > _ZERO
+        x_side = lx >= ly
+        gl = np.where(is_out[..., None], out_xy / np.where(is_out, outside, _ONE)[..., None],
+                      np.stack([x_side, ~x_side], -1))
+        gl = np.copysign(gl, loc)
+        # back to the world frame: the transpose of (r_ax, r_ay)
+        grad = gl[..., 0:1] * g.r_wx + gl[..., 1:2] * g.r_wy
+        return cl, grad
+
+    @staticmethod
+    def _poly_gradient(p: Array, g: _Shapes) -> tuple[Array, Array]:
+        dx = p[:, 0, None, None] - g.p_x0  # (N, Mp, V)
+        dy = p[:, 1, None, None] - g.p_y0
+        t = np.minimum(np.maximum((dx * g.p_ex + dy * g.p_ey) * g.p_inv, _ZERO), 1.0)
+        rx, ry = dx - t * g.p_ex, dy - t * g.p_ey  # from the edge's nearest point to p
+        dist_e = np.hypot(rx, ry)
+        k = dist_e.argmin(axis=2)[..., None]  # the nearest edge
+        dist = np.take_along_axis(dist_e, k, 2)[..., 0]
+        inside = ((g.p_ex * dy - g.p_ey * dx) >= _ZERO).all(axis=2)
+        sign = np.where(inside, -_ONE, _ONE)
+        on = dist == _ZERO  # on the boundary: the nearest edge's outward normal
+        inv = sign / np.where(on, _ONE, dist)
+        grad = np.stack([np.take_along_axis(rx, k, 2)[..., 0] * inv,
+                         np.take_along_axis(ry, k, 2)[..., 0] * inv], -1)
+        if on.any():
+            ex = np.take_along_axis(np.broadcast_to(g.p_ex, dx.shape), k, 2)[..., 0]
+            ey = np.take_along_axis(np.broadcast_to(g.p_ey, dx.shape), k, 2)[..., 0]
+            le = np.hypot(ex, ey)
+            grad[on] = np.stack([ey, -ex], -1)[on] / np.where(le > _ZERO, le, _ONE)[on][:, None]
+        return np.where(inside, -dist, dist), grad
+
+
+def clearance_lower_bound(item: tuple[int, float, float, float, float, float, float, float, float],
+                          px: float, py: float) -> float:
+    """A lower bound of the clearance of point (px, py) to one obstacle
+    (:attr:`ObstacleSet.screen_items`), cheap in Python floats: exact for a circle, the
+    larger of the two box-frame excesses for a rect (the clearance outside is their
+    hypotenuse, inside their maximum), centre distance less the bounding radius for a
+    polygon; less a margin far above the rounding of these terms."""
+    kind, cx, cy, c, s, a, b = item[:7]
+    dx, dy = px - cx, py - cy
+    margin = 1e-9 * (1.0 + abs(dx) + abs(dy) + a + b)
+    if kind == RECT:
+        return max(abs(c * dx + s * dy) - a, abs(c * dy - s * dx) - b) - margin
+    return math.hypot(dx, dy) - a - margin
+
+
 def _pad(v: Array, n: int) -> Array:
     """``v`` (V, 2) padded to n rows by repeating its last row."""
     return v if v.shape[0] == n else np.concatenate([v, np.repeat(v[-1:], n - v.shape[0], 0)])
@@ -197,6 +302,8 @@ class _Shapes:
         self.r_center, self.r_half = obs.center[rect], obs.half[rect]
         self.r_ax = np.stack([c, -s], -1)  # coefficients of dx in (lx, ly)
         self.r_ay = np.stack([s, c], -1)  # coefficients of dy
+        self.r_wx = np.stack([c, s], -1)  # world-frame (x, y) of the box's x axis
+        self.r_wy = np.stack([-s, c], -1)  # and of its y axis
         if poly.size:
             v0 = obs.vertices()[poly]  # (Mp, V, 2), padded: zero-length edges change nothing
             e = np.roll(v0, -1, axis=1) - v0

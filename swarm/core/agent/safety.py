@@ -45,14 +45,16 @@ import numpy as np
 
 from swarm.core.config import Scenario
 from swarm.core.geometry import Array
-from swarm.core.obstacles import ObstacleSet
+from swarm.core.obstacles import ObstacleSet, clearance_lower_bound
 
 NOMINAL, FILTERED, FALLBACK = 0, 1, 2  # what the filter did to a member's command
-GRAD_STEP_M = 1e-5  # central-difference step of an obstacle clearance's gradient, m
 SLACK_WEIGHT = 1e3  # weight of the constraints' squared violation in the fallback QP
 DEADLOCK_SLACK = 1e-6  # a pair constraint within this (relative) of its bound binds
 ONE_CONSTRAINT_TOL = 1e-9  # the closed form's point meets the other constraints within this (relative)
 DEADLOCK_MPS = 0.1  # the filter took more than this speed away: turn right (see _solve)
+SCALAR_ROWS = 96  # up to this many members, pairs and (member, obstacle) rows, the screen runs in Python floats
+# margins of the obstacle screen (relative, and m/s), far above the rounding of its terms
+SCREEN_REL, SCREEN_ABS = 1e-6, 1e-9
 if TYPE_CHECKING:
     from scipy import sparse
 
@@ -98,17 +100,6 @@ class Neighbors:
         return Neighbors(np.zeros(0, dtype=int), np.zeros((0, 2)), np.zeros((0, 2)))
 
 
-def obstacle_gradient(obs: ObstacleSet, p: Array) -> Array:
-    """Gradient (k, M, 2) of the clearance of points p (k, 2) by central differences
-    (any shape :meth:`ObstacleSet.clearance` knows)."""
-    k = p.shape[0]
-    step = np.array([[GRAD_STEP_M, 0.0], [0.0, GRAD_STEP_M]])
-    g = np.empty((k, obs.m, 2))
-    for a in range(2):
-        g[..., a] = (obs.clearance(p + step[a]) - obs.clearance(p - step[a])) / (2.0 * GRAD_STEP_M)
-    return g
-
-
 class SafetyFilter:
     """The filter of a batch of n members (:meth:`apply` once per tick)."""
 
@@ -117,6 +108,9 @@ class SafetyFilter:
         self.params = params
         self.lo = np.array(params.lo)
         self.hi = np.array(params.hi)
+        # the fastest world-frame speed a command in the box gives (any heading), m/s
+        self._box_speed = math.hypot(max(abs(params.lo[0]), abs(params.hi[0])),
+                                     max(abs(params.lo[1]), abs(params.hi[1]))) * (1.0 + SCREEN_REL)
         self.solves = 0  # QPs solved so far (members x ticks)
         self.fallbacks = 0  # of which infeasible: the slack QP's command was used
         clarabel, sparse = _solver_modules()
@@ -131,78 +125,67 @@ class SafetyFilter:
         """Filter the commands ``u`` (n, 3) in place; returns what was done per member
         (NOMINAL, FILTERED or FALLBACK). ``sensed`` (n, M): which obstacles each member
         senses (None: all); ``heading_trig`` (n, 2): numpy's cos and sin of ``psi`` if the
-        caller has them."""
+        caller has them.
+
+        Which members need a QP is decided in two stages: the pair constraints exactly,
+        and for the obstacles a conservative screen (a lower bound of the clearance
+        against the speed the member and the obstacle close at, which bounds what the
+        unit gradient can take) followed by the exact test for the members it leaves.
+        Up to :data:`SCALAR_ROWS` members, pairs and (member, obstacle) rows, the pairs
+        and the screen run in Python floats with the same arithmetic, operation by
+        operation (the same decisions: pairs exactly, the screen only ever letting more
+        members through to the exact test); the exact obstacle test and the QPs always
+        run on arrays, member by member, so a member gets the same command in a batch of
+        one as in a batch of all."""
         P = self.params
         n = self.n
         status = np.zeros(n, dtype=np.int8)
         if heading_trig is None:
-            c, s = np.cos(psi), np.sin(psi)
+            trig = np.stack([np.cos(psi), np.sin(psi)], -1)
         else:
-            c, s = heading_trig[:, 0], heading_trig[:, 1]
-        vw = np.empty((n, 2))  # world velocity of the law's command: R(psi) (vx, vy)
-        vw[:, 0] = c * u[:, 0] - s * u[:, 1]
-        vw[:, 1] = s * u[:, 0] + c * u[:, 1]
-        need = np.zeros(n, dtype=bool)
-        # pairs: a . v_i >= a . v_j - gamma h / 2, a = 2 (p_i - p_j)
-        pa = pb = None
-        if nb.row.size:
-            dp = p[nb.row] - nb.p
-            h = dp[:, 0] * dp[:, 0] + dp[:, 1] * dp[:, 1] - P.d_min_m * P.d_min_m
-            a = 2.0 * dp
-            b = a[:, 0] * nb.v[:, 0] + a[:, 1] * nb.v[:, 1] - 0.5 * P.gamma * h
-            lhs = a[:, 0] * vw[nb.row, 0] + a[:, 1] * vw[nb.row, 1]
-            need[nb.row[lhs < b]] = True
-            pa, pb = a, b
-        # obstacles: n . v_i >= n . v_o - gamma_o (c - d_safe)
-        oa = ob = orows = omask = None
-        if obs.m and (sensed is None or np.count_nonzero(sensed)):
-            orows = np.arange(n) if sensed is None else np.flatnonzero(sensed.any(axis=1))
-            cl = obs.clearance(p[orows])
-            vo = obs.velocity
-            omask = np.ones(cl.shape, dtype=bool) if sensed is None else sensed[orows]
-            # a constraint n . (v_i - v_o) >= -gamma_o (c - d_safe) holds whatever the
-            # gradient n (|n_x|, |n_y| <= 1) while gamma_o (c - d_safe) >= |w_x| + |w_y|,
-            # w = v_i - v_o (with a margin for the rounding of the central differences):
-            # the gradient (four more clearances) only for the members with an obstacle
-            # nearer than that
-            w = vw[orows][:, None, :] - vo[None, :, :]
-            reach = np.abs(w).sum(axis=2) * (1.0 + 1e-6) + 1e-9
-            near = omask & (P.gamma_obstacle * (cl - P.d_safe_m) < reach)
-            keep = near.any(axis=1)
-            if np.count_nonzero(keep):
-                orows, cl, omask = orows[keep], cl[keep], omask[keep]
-                g = obstacle_gradient(obs, p[orows])
-                ob = (g[..., 0] * vo[:, 0] + g[..., 1] * vo[:, 1]
-                      - P.gamma_obstacle * (cl - P.d_safe_m))
-                lhs = g[..., 0] * vw[orows, 0][:, None] + g[..., 1] * vw[orows, 1][:, None]
-                need[orows[((lhs < ob) & omask).any(axis=1)]] = True
-                oa = g
-            else:
-                orows = None
-        if not np.count_nonzero(need):
+            trig = heading_trig
+        has_obs = obs.m > 0 and (sensed is None or bool(np.count_nonzero(sensed)))
+        if n + nb.row.size + (n * obs.m if has_obs else 0) <= SCALAR_ROWS:
+            need_rows, near_rows = self._screen_scalar(p, trig, u, nb, obs, sensed, has_obs)
+        else:
+            need_rows, near_rows = self._screen_arrays(p, trig, u, nb, obs, sensed, has_obs)
+        # the exact obstacle test of the members the screen leaves:
+        # n . v_i >= n . v_o - gamma_o (c - d_safe)
+        ob_rows: dict[int, tuple[Array, Array]] = {}
+        if near_rows:
+            hit = self._obstacle_rows(near_rows, p, trig, u, obs, sensed, ob_rows)
+            need_rows.update(i for i, h in zip(near_rows, hit, strict=True) if h)
+        if has_obs and need_rows:  # a member that needs a QP for its pairs alone
+            rest = sorted(i for i in need_rows if i not in ob_rows
+                          and (sensed is None or sensed[i].any()))
+            if rest:
+                self._obstacle_rows(rest, p, trig, u, obs, sensed, ob_rows)
+        if not need_rows:
             return status
         # one small QP per member that needs it, from its own rows only (nb.row is sorted:
         # a member's pairs are one slice)
-        cut = np.searchsorted(nb.row, np.arange(n + 1)) if pa is not None else None
-        orow_of = {} if orows is None else {int(r): j for j, r in enumerate(orows.tolist())}
-        for i in np.flatnonzero(need).tolist():
+        cut = np.searchsorted(nb.row, np.arange(n + 1)).tolist() if nb.row.size else None
+        d2, g2 = P.d_min_m * P.d_min_m, 0.5 * P.gamma
+        for i in sorted(need_rows):
             rows_a: list[Array] = []
             rows_b: list[Array] = []
             n_pairs = 0
-            if cut is not None:
-                lo, hi = int(cut[i]), int(cut[i + 1])
-                rows_a.append(pa[lo:hi])  # type: ignore[index]
-                rows_b.append(pb[lo:hi])  # type: ignore[index]
+            if cut is not None and cut[i + 1] > cut[i]:
+                # pairs: a . v_i >= a . v_j - gamma h / 2, a = 2 (p_i - p_j)
+                lo, hi = cut[i], cut[i + 1]
+                dp = p[i] - nb.p[lo:hi]
+                h = dp[:, 0] * dp[:, 0] + dp[:, 1] * dp[:, 1] - d2
+                pa = 2.0 * dp
+                rows_a.append(pa)
+                rows_b.append(pa[:, 0] * nb.v[lo:hi, 0] + pa[:, 1] * nb.v[lo:hi, 1] - g2 * h)
                 n_pairs = hi - lo
-            j = orow_of.get(i)
-            if j is not None:
-                assert oa is not None and ob is not None and omask is not None
-                m = omask[j]
-                rows_a.append(oa[j][m])
-                rows_b.append(ob[j][m])
+            o = ob_rows.get(i)
+            if o is not None:
+                rows_a.append(o[0])
+                rows_b.append(o[1])
             A_w = np.concatenate(rows_a)
             bb = np.concatenate(rows_b)
-            ci, si = float(c[i]), float(s[i])
+            ci, si = float(trig[i, 0]), float(trig[i, 1])
             A = np.empty_like(A_w)  # (R(psi)^T a): the constraint on the body-frame command
             A[:, 0] = ci * A_w[:, 0] + si * A_w[:, 1]
             A[:, 1] = -si * A_w[:, 0] + ci * A_w[:, 1]
@@ -210,6 +193,106 @@ class SafetyFilter:
             u[i, 0], u[i, 1] = x
             status[i] = st
         return status
+
+    def _obstacle_rows(self, rows: list[int], p: Array, trig: Array, u: Array, obs: ObstacleSet,
+                       sensed: np.ndarray | None, out: dict[int, tuple[Array, Array]]) -> list[bool]:
+        """The obstacle constraints (world-frame a, b) of members ``rows`` into ``out``, and
+        whether the law's command breaks one. A member's QP gets the constraints of every
+        obstacle it senses but those no command in the box can break (gamma_o (c - d_safe)
+        above the fastest closing speed, box and obstacle): which those are depends on
+        the member alone, not on which screen let it through."""
+        P = self.params
+        r = np.array(rows)
+        cl, g = obs.clearance_gradient(p[r])
+        vo = obs.velocity
+        margin = P.gamma_obstacle * (cl - P.d_safe_m)
+        ob = g[..., 0] * vo[:, 0] + g[..., 1] * vo[:, 1] - margin
+        c, s = trig[r, 0], trig[r, 1]
+        vwx = c * u[r, 0] - s * u[r, 1]
+        vwy = s * u[r, 0] + c * u[r, 1]
+        viol = g[..., 0] * vwx[:, None] + g[..., 1] * vwy[:, None] < ob
+        keep = margin < self._box_speed + np.hypot(vo[:, 0], vo[:, 1]) * (1.0 + SCREEN_REL) + SCREEN_ABS
+        if sensed is not None:
+            keep &= sensed[r]
+        viol &= keep
+        for j, i in enumerate(rows):
+            k = keep[j]
+            out[i] = (g[j][k], ob[j][k])
+        return viol.any(axis=1).tolist()
+
+    def _screen_arrays(self, p: Array, trig: Array, u: Array, nb: Neighbors, obs: ObstacleSet,
+                       sensed: np.ndarray | None, has_obs: bool) -> tuple[set[int], list[int]]:
+        """The members whose pair constraints the law's command breaks, and those the
+        obstacle screen leaves for the exact test (sorted), on arrays."""
+        P = self.params
+        n = self.n
+        c, s = trig[:, 0], trig[:, 1]
+        vw = np.empty((n, 2))  # world velocity of the law's command: R(psi) (vx, vy)
+        vw[:, 0] = c * u[:, 0] - s * u[:, 1]
+        vw[:, 1] = s * u[:, 0] + c * u[:, 1]
+        need: set[int] = set()
+        if nb.row.size:
+            dp = p[nb.row] - nb.p
+            h = dp[:, 0] * dp[:, 0] + dp[:, 1] * dp[:, 1] - P.d_min_m * P.d_min_m
+            a = 2.0 * dp
+            b = a[:, 0] * nb.v[:, 0] + a[:, 1] * nb.v[:, 1] - 0.5 * P.gamma * h
+            vi = vw[nb.row]
+            hit = nb.row[a[:, 0] * vi[:, 0] + a[:, 1] * vi[:, 1] < b]
+            if hit.size:
+                need.update(hit.tolist())
+        if not has_obs:
+            return need, []
+        orows = np.arange(n) if sensed is None else np.flatnonzero(sensed.any(axis=1))
+        cl = obs.clearance(p[orows])
+        w = vw[orows][:, None, :] - obs.velocity[None, :, :]
+        reach = np.hypot(w[..., 0], w[..., 1]) * (1.0 + SCREEN_REL) + SCREEN_ABS
+        near = P.gamma_obstacle * (cl - P.d_safe_m) < reach
+        if sensed is not None:
+            near &= sensed[orows]
+        return need, orows[near.any(axis=1)].tolist()
+
+    def _screen_scalar(self, p: Array, trig: Array, u: Array, nb: Neighbors, obs: ObstacleSet,
+                       sensed: np.ndarray | None, has_obs: bool) -> tuple[set[int], list[int]]:
+        """:meth:`_screen_arrays` in Python floats: the pairs with its arithmetic, the
+        obstacles against a lower bound of their clearance (:func:`clearance_lower_bound`)."""
+        P = self.params
+        n = self.n
+        tl, ul = trig.tolist(), u.tolist()
+        vw = [(ci * ui[0] - si * ui[1], si * ui[0] + ci * ui[1]) for (ci, si), ui in zip(tl, ul, strict=True)]
+        need: set[int] = set()
+        pl = p.tolist()
+        if nb.row.size:
+            d2, g2 = P.d_min_m * P.d_min_m, 0.5 * P.gamma
+            for i, (qx, qy), (wx, wy) in zip(nb.row.tolist(), nb.p.tolist(), nb.v.tolist(), strict=True):
+                if i in need:
+                    continue
+                px, py = pl[i]
+                dx, dy = px - qx, py - qy
+                h = dx * dx + dy * dy - d2
+                ax, ay = 2.0 * dx, 2.0 * dy
+                vx, vy = vw[i]
+                if ax * vx + ay * vy < ax * wx + ay * wy - g2 * h:
+                    need.add(i)
+        if not has_obs:
+            return need, []
+        gam, d_safe = P.gamma_obstacle, P.d_safe_m
+        items = obs.screen_items
+        rows = range(n) if sensed is None else np.flatnonzero(sensed.any(axis=1)).tolist()
+        sl = None if sensed is None else sensed.tolist()
+        near: list[int] = []
+        for i in rows:
+            px, py = pl[i]
+            vx, vy = vw[i]
+            for m, item in enumerate(items):
+                if sl is not None and not sl[i][m]:
+                    continue
+                c_lb = clearance_lower_bound(item, px, py)
+                wx, wy = vx - item[7], vy - item[8]
+                reach = math.hypot(wx, wy) * (1.0 + SCREEN_REL) + SCREEN_ABS
+                if gam * (c_lb - d_safe) < reach:
+                    near.append(i)
+                    break
+        return need, near
 
     def _solve(self, u_nom: Array, A: Array, b: Array, n_pairs: int = 0
                ) -> tuple[tuple[float, float], int]:
