@@ -22,17 +22,23 @@ Experiment file::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import hashlib
 import itertools
 import json
 import math
 import os
+import pickle
 import signal
+import subprocess
 import sys
+import threading
 import tomllib
 from collections import Counter
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -40,6 +46,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from swarm.cluster import CONNECT_TIMEOUT_S, ClusterSpec
 from swarm.core.config import Scenario, apply_overrides, load_scenario_data, scenario_from_dict
 from swarm.core.enums import ENGINES, Engine
 from swarm.core.errors import ConfigError, SwarmError
@@ -155,10 +162,50 @@ def scenario_for(spec: dict[str, Any], source: str = "experiment") -> Scenario:
     return s
 
 
-def execute(spec: dict[str, Any]) -> dict[str, Any]:
-    """Run one grid point (in a worker process) and return its summary row."""
-    doc = run(scenario_for(spec), Engine(spec["engine"]), None, argv=["experiment"]).doc
-    return {"spec": spec, "row": summarize(spec, doc)}
+def execute(spec: dict[str, Any], scenario: Scenario | None = None) -> dict[str, Any]:
+    """Run one grid point (in a worker process) and return its summary row; ``scenario``:
+    the run's scenario already resolved (a cluster's workers get it from the submitting
+    host, which reads the files), else read here. On a Dask worker the stored result
+    also says which worker ran it (``worker``, its address, and ``worker_pid``; not
+    columns of results.csv)."""
+    s = scenario if scenario is not None else scenario_for(spec)
+    if threading.current_thread() is not threading.main_thread() and spec["engine"] != str(Engine.INPROC):
+        row = _run_in_child(spec, s)  # a Dask worker's thread: the runtime needs a main thread
+    else:
+        row = summarize(spec, run(s, Engine(spec["engine"]), None, argv=["experiment"]).doc)
+    out = {"spec": spec, "row": row}
+    if scenario is not None:
+        from swarm.cluster import worker_address
+
+        out["worker"], out["worker_pid"] = worker_address(), os.getpid()
+    return out
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    """The child gets SIGTERM when the thread that started it goes (a worker killed)."""
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _run_in_child(spec: dict[str, Any], s: Scenario) -> dict[str, Any]:
+    """One run of a multi-process engine in a child process of its own (whose launcher
+    starts and stops the run's router, world and agents, on this host): the summary row."""
+    r = subprocess.run([sys.executable, "-c", "from swarm.experiment import _child_main; _child_main()"],
+                       input=pickle.dumps((spec, s)), capture_output=True, preexec_fn=_die_with_parent,
+                       check=False)
+    if r.returncode != 0:
+        tail = r.stderr.decode(errors="replace").strip().splitlines()
+        raise SwarmError(f"the run's process exited with {r.returncode}: {tail[-1] if tail else ''}")
+    return json.loads(r.stdout)  # type: ignore[no-any-return]
+
+
+def _child_main() -> None:
+    """:func:`_run_in_child`'s child: (spec, scenario) pickled on stdin, the row on stdout."""
+    spec, s = pickle.loads(sys.stdin.buffer.read())
+    with contextlib.redirect_stdout(sys.stderr):  # stdout carries the row only
+        row = summarize(spec, run(s, Engine(spec["engine"]), None, argv=["experiment"]).doc)
+    sys.stdout.write(json.dumps(row))
 
 
 def _store(path: Path, result: dict[str, Any]) -> None:
@@ -172,51 +219,29 @@ def _init_worker() -> None:
 
 
 def run_experiment(exp: Experiment, out: Path, jobs: int = 2, progress: bool = True,
-                   figures: bool = True) -> Path:
-    """Run (or resume) an experiment into ``out``; returns the path of results.csv."""
+                   figures: bool = True, cluster: ClusterSpec | None = None) -> Path:
+    """Run (or resume) an experiment into ``out`` on a local pool of ``jobs`` processes, or
+    on a Dask ``cluster`` (:mod:`swarm.cluster`); returns the path of results.csv."""
     out = Path(out)
     rundir = out / "runs"
-    rundir.mkdir(parents=True, exist_ok=True)
-    (out / "experiment.json").write_text(json.dumps(
-        {"name": exp.name, "source": exp.source, "engine": exp.engine, "scenarios": exp.scenarios,
-         "seeds": exp.seeds, "grid": exp.grid, "set": exp.fixed}, indent=2))
     specs = exp.runs()
     todo = [s for s in specs if not (rundir / f"{s['run_id']}.json").exists()]
-    if progress or len(todo) < len(specs):
-        print(f"{exp.name}: {len(specs) - len(todo)} of {len(specs)} runs already finished, "
-              f"{len(todo)} to run", file=sys.stderr)
-    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc=exp.name, unit="run",
-               disable=not progress, file=sys.stderr, dynamic_ncols=True)
     failures: list[str] = []
-    if todo:
-        pool = ProcessPoolExecutor(max_workers=max(1, jobs), initializer=_init_worker)
-        pending: dict[Future[dict[str, Any]], dict[str, Any]] = {}
-        it = iter(todo)
-        try:
-            for spec in itertools.islice(it, 2 * max(1, jobs)):
-                pending[pool.submit(execute, spec)] = spec
-            while pending:
-                done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    spec = pending.pop(fut)
-                    try:
-                        res = fut.result()
-                    except Exception as e:  # a failed run is reported, the sweep goes on
-                        failures.append(f"{spec['run_id']}: {e}")
-                    else:
-                        _store(rundir / f"{spec['run_id']}.json", res)
-                    bar.update(1)
-                    nxt = next(it, None)
-                    if nxt is not None:
-                        pending[pool.submit(execute, nxt)] = nxt
-        except KeyboardInterrupt:
-            for fut in pending:
-                fut.cancel()
-            pool.shutdown(wait=True, cancel_futures=True)
-            bar.close()
-            raise
-        pool.shutdown(wait=True)
-    bar.close()
+    with contextlib.ExitStack() as stack:
+        # the cluster first: one that cannot be reached leaves no output directory behind
+        pool, slots, remote = stack.enter_context(_pool(cluster, jobs)) if todo else (None, None, False)
+        rundir.mkdir(parents=True, exist_ok=True)
+        (out / "experiment.json").write_text(json.dumps(
+            {"name": exp.name, "source": exp.source, "engine": exp.engine, "scenarios": exp.scenarios,
+             "seeds": exp.seeds, "grid": exp.grid, "set": exp.fixed}, indent=2))
+        if progress or len(todo) < len(specs):
+            print(f"{exp.name}: {len(specs) - len(todo)} of {len(specs)} runs already finished, "
+                  f"{len(todo)} to run", file=sys.stderr)
+        if pool is not None and slots is not None:
+            bar = stack.enter_context(tqdm(total=len(specs), initial=len(specs) - len(todo), desc=exp.name,
+                                           unit="run", disable=not progress, file=sys.stderr,
+                                           dynamic_ncols=True))
+            _sweep(pool, slots, remote, todo, rundir, bar, failures)
     rows = []
     for spec in specs:
         p = rundir / f"{spec['run_id']}.json"
@@ -232,20 +257,88 @@ def run_experiment(exp: Experiment, out: Path, jobs: int = 2, progress: bool = T
     return csv_path
 
 
+@contextmanager
+def _pool(cluster: ClusterSpec | None, jobs: int) -> Iterator[tuple[Executor, Callable[[], int], bool]]:
+    """The executor of a sweep, how many runs to keep in flight, and whether it is a
+    cluster's (whose workers get each run's scenario resolved)."""
+    if cluster is not None:
+        from swarm.cluster import executor
+
+        with executor(cluster) as (pool, threads):
+            yield pool, lambda: 2 * threads(), True
+            pool.shutdown(wait=True)
+        return
+    pool = ProcessPoolExecutor(max_workers=max(1, jobs), initializer=_init_worker)
+    try:
+        yield pool, lambda: 2 * max(1, jobs), False
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _sweep(pool: Executor, slots: Callable[[], int], remote: bool, todo: list[dict[str, Any]],
+           rundir: Path, bar: tqdm, failures: list[str]) -> None:  # type: ignore[type-arg]
+    """Keep ``slots()`` runs in flight; store each finished one atomically as it completes
+    (on Ctrl-C the outstanding ones are cancelled: every finished run is kept)."""
+    pending: dict[Future[dict[str, Any]], dict[str, Any]] = {}
+    it = iter(todo)
+
+    def submit(spec: dict[str, Any]) -> None:
+        fut = pool.submit(execute, spec, scenario_for(spec)) if remote else pool.submit(execute, spec)
+        pending[fut] = spec
+
+    try:
+        for spec in itertools.islice(it, slots()):
+            submit(spec)
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                spec = pending.pop(fut)
+                try:
+                    res = fut.result()
+                except Exception as e:  # a failed run is reported, the sweep goes on
+                    failures.append(f"{spec['run_id']}: {type(e).__name__}: {e}")
+                else:
+                    _store(rundir / f"{spec['run_id']}.json", res)
+                bar.update(1)
+            for spec in itertools.islice(it, max(0, slots() - len(pending))):
+                submit(spec)
+    except BaseException:
+        for fut in pending:
+            fut.cancel()
+        raise
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
     exp = load_experiment(args.experiment, engine=args.engine)
     out = Path(args.out or Path("runs") / f"experiment-{exp.name}")
     if out.exists() and not out.is_dir():
         raise ConfigError(str(out), "--out", "exists and is not a directory")
-    probe_dir(out, out, "--out")  # an existing directory is resumed
     if args.jobs < 1:
         raise ConfigError("--jobs", "", f"must be >= 1, got {args.jobs}")
+    if args.cluster_timeout_s <= 0:
+        raise ConfigError("--cluster-timeout-s", "", f"must be > 0, got {args.cluster_timeout_s:g}")
+    if args.cluster_min_workers < 1:
+        raise ConfigError("--cluster-min-workers", "", f"must be >= 1, got {args.cluster_min_workers}")
+    cluster = (ClusterSpec.parse(args.cluster, args.cluster_timeout_s, args.cluster_min_workers)
+               if args.cluster is not None else None)
+    # an existing directory is resumed; a new one is made when the sweep starts (not for a
+    # cluster that cannot be reached)
+    probe_dir(out if out.is_dir() else out.parent, out, "--out")
     n = len(exp.runs())
+    where = f"{args.jobs} jobs" if cluster is None else cluster.describe()
     print(f"{exp.name}: {n} runs ({len(exp.scenarios)} scenarios x "
           f"{math.prod(len(v) for v in exp.grid.values())} grid points x {len(exp.seeds)} seeds), "
-          f"engine {exp.engine}, {args.jobs} jobs -> {out}", file=sys.stderr)
-    path = run_experiment(exp, Path(out), jobs=args.jobs, progress=not args.no_progress,
-                          figures=not args.no_figures)
+          f"engine {exp.engine}, {where} -> {out}", file=sys.stderr)
+    try:
+        path = run_experiment(exp, Path(out), jobs=args.jobs, progress=not args.no_progress,
+                              figures=not args.no_figures, cluster=cluster)
+    except KeyboardInterrupt:
+        done = len(list((out / "runs").glob("*.json"))) if (out / "runs").is_dir() else 0
+        print(f"swarm: interrupted (Ctrl-C): every run in flight cancelled; {done} finished "
+              f"run(s) kept in {out / 'runs'} (rerun the same command to resume)", file=sys.stderr)
+        return 128 + int(signal.SIGINT)
     with open(path, newline="") as fh:
         verdicts = Counter(r["verdict"] for r in csv.DictReader(fh))
     print(f"results: {path} (verdicts: " + ", ".join(f"{verdicts[v]} {v}" for v in ("ok", "degraded", "failed")
@@ -260,7 +353,14 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("experiment", help="run a grid of scenarios x parameters x seeds")
     p.add_argument("experiment", help="built-in experiment name or experiment TOML path")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel runs")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel runs (local pool)")
+    p.add_argument("--cluster", default=None, metavar="ADDRESS",
+                   help="run on Dask: a scheduler's address (tcp://HOST:8786) or local[:N] "
+                        "(a LocalCluster of N workers); needs the [cluster] extra")
+    p.add_argument("--cluster-timeout-s", type=float, default=CONNECT_TIMEOUT_S, metavar="S",
+                   help="give up on a scheduler that does not answer, or lacks its workers, within S s")
+    p.add_argument("--cluster-min-workers", type=int, default=1, metavar="N",
+                   help="wait for N workers on the scheduler before submitting runs (default 1)")
     p.add_argument("--engine", choices=ENGINES, default=None)
     p.add_argument("--out", type=Path, default=None, help="output directory (resumable)")
     p.add_argument("--no-progress", action="store_true")

@@ -262,3 +262,86 @@ def test_netns_insecure_and_tls(prefix: str, tmp_path: Path, mode: str) -> None:
     assert list(tmp.iterdir()) == []
     assert namespaces(prefix) == set()
     assert swarm_processes(run, str(out)) == []
+
+
+def _build_hosts(prefix: str, subnet: str, n: int) -> list[str]:
+    """``n`` hosts as deploy/netns.sh builds them: namespaces ``<prefix>-h<i>`` with eth0 =
+    ``<subnet>.<i+1>/24`` on one bridge in ``<prefix>-sw``, nothing else reachable."""
+    def ip(*a: str) -> None:
+        subprocess.run(["ip", *a], check=True, capture_output=True)
+
+    sw = f"{prefix}-sw"
+    ip("netns", "add", sw)
+    ip("-n", sw, "link", "set", "lo", "up")
+    ip("-n", sw, "link", "add", "br0", "type", "bridge")
+    ip("-n", sw, "link", "set", "br0", "up")
+    hosts = []
+    for i in range(n):
+        ns = f"{prefix}-h{i}"
+        ip("netns", "add", ns)
+        ip("-n", ns, "link", "set", "lo", "up")
+        ip("-n", ns, "link", "add", "eth0", "type", "veth", "peer", "name", f"p{i}", "netns", sw)
+        ip("-n", sw, "link", "set", f"p{i}", "master", "br0")
+        ip("-n", sw, "link", "set", f"p{i}", "up")
+        ip("-n", ns, "addr", "add", f"{subnet}.{i + 1}/24", "dev", "eth0")
+        ip("-n", ns, "link", "set", "eth0", "up")
+        hosts.append(ns)
+    return hosts
+
+
+DASK_SWEEP = """
+name = "netns-dask"
+scenarios = ["v-straight"]
+seeds = [1, 2, 3]
+[set]
+duration_s = 8.0
+[grid]
+"faults.delay_ms" = [0, 150]
+"""
+
+
+def test_dask_cluster_across_namespaces(prefix: str, tmp_path: Path) -> None:
+    """deploy/README.md's multi-host sweep on three "hosts" and a fourth submitting: the
+    scheduler in host 0, a worker in each of hosts 1 and 2, ``swarm experiment --cluster``
+    in host 3; results come back to the submitting host (its --out), equal to the local
+    pool's, and both workers ran runs."""
+    pytest.importorskip("distributed")
+    subnet = "10.78.0"
+    exp = tmp_path / "sweep.toml"
+    exp.write_text(DASK_SWEEP)
+    ref = subprocess.run(swarm_cmd("experiment", str(exp), "--out", str(tmp_path / "pool"), "--jobs", "2",
+                                   "--no-figures", "--no-progress"),
+                         env=child_env(), capture_output=True, text=True, timeout=120)
+    assert ref.returncode == 0, ref.stderr
+    dask = str(Path(sys.executable).parent / "dask")
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        h = _build_hosts(prefix, subnet, 4)
+        addr = f"tcp://{subnet}.1:8786"
+        procs.append(subprocess.Popen(["ip", "netns", "exec", h[0], dask, "scheduler", "--host", f"{subnet}.1",
+                                       "--port", "8786", "--no-dashboard"], env=child_env(),
+                                      stdout=subprocess.DEVNULL, stderr=open(tmp_path / "scheduler.log", "w")))  # noqa: SIM115
+        for i in (1, 2):
+            procs.append(subprocess.Popen(
+                ["ip", "netns", "exec", h[i], dask, "worker", addr, "--host", f"{subnet}.{i + 1}",
+                 "--nworkers", "1", "--nthreads", "1", "--no-dashboard"], env=child_env(),
+                stdout=subprocess.DEVNULL, stderr=open(tmp_path / f"worker{i}.log", "w")))  # noqa: SIM115
+        r = subprocess.run(["ip", "netns", "exec", h[3], *swarm_cmd(
+            "experiment", str(exp), "--out", str(tmp_path / "cluster"), "--cluster", addr,
+            "--cluster-min-workers", "2", "--cluster-timeout-s", "60", "--no-figures", "--no-progress")],
+            env=child_env(), capture_output=True, text=True, timeout=240)
+        assert r.returncode == 0, r.stderr
+        assert (tmp_path / "cluster" / "results.csv").read_bytes() == (tmp_path / "pool" / "results.csv").read_bytes()
+        workers = {json.loads(p.read_text())["worker"].rsplit(":", 1)[0]
+                   for p in (tmp_path / "cluster" / "runs").glob("*.json")}
+        assert workers == {f"tcp://{subnet}.2", f"tcp://{subnet}.3"}
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        subprocess.run([str(SCRIPT), "--prefix", prefix, "--clean"], capture_output=True)
