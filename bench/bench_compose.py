@@ -1,10 +1,11 @@
-"""Composed agents (issue 12, part 2): realtime deep V runs of N UAVs (``v:K``) with one
-agent process per UAV and with K UAVs per process (``swarm run --agents-per-process K``),
-secured, world and router on the same 2 cores. Per run: the deadlines met over every
+"""Composed agents (issue 12, parts 2 and 3): realtime deep V runs of N UAVs (``v:K``) with
+one agent process per UAV and with K UAVs per process (``swarm run --agents-per-process K``),
+on the per-UAV wire or the batched one (a case ``N:K:b``: ``--wire batched``), secured,
+world and router on the same 2 cores. Per run: the deadlines met over every
 UAV, the agents' CPU per UAV (each process's CPU over its stepping window, divided by its
 UAVs), RSS per process and per UAV, the world's CPU, the verdict.
 
-    PYTHONPATH=. python bench/bench_compose.py [--cases 21:1,21:7,21:21,51:17,51:51,101:25]
+    PYTHONPATH=. python bench/bench_compose.py [--cases 21:1,21:7,21:21,51:17,51:51,101:25,101:25:b]
 
 Prints a markdown table and writes bench/results/compose.json.
 """
@@ -30,16 +31,16 @@ from bench.bench_runtime import env  # noqa: E402
 RESULTS = ROOT / "bench" / "results" / "compose.json"
 
 
-def one(tmp: Path, n: int, k: int, seconds: float) -> dict[str, Any]:
-    out = tmp / f"run-{n}-{k}"
+def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav") -> dict[str, Any]:
+    out = tmp / f"run-{n}-{k}-{wire}"
     cmd = [sys.executable, "-m", "swarm", "run", "v-straight", "--engine", "realtime", "--out", str(out),
            "--no-figures", "--no-record", "--quiet", "--timeout-s", "180", "--agents-per-process", str(k),
-           "--set", f'formation="v:{(n - 1) // 2}"', "--set", f"duration_s={seconds:g}"]
+           "--set", f'formation="v:{(n - 1) // 2}"', "--set", f"duration_s={seconds:g}", "--wire", wire]
     t0 = time.perf_counter()
     p = subprocess.run(cmd, env=env(), capture_output=True, text=True, timeout=seconds + 300)
     wall = time.perf_counter() - t0
     if not (out / "metrics.json").exists():
-        return {"n": n, "k": k, "ok": False, "error": p.stderr[-500:]}
+        return {"n": n, "k": k, "wire": wire, "ok": False, "error": p.stderr[-500:]}
     m = json.loads((out / "metrics.json").read_text())
     rt, ag = m["runtime"], m["runtime"]["agents"]
     steps = sum(a["steps"] for a in ag.values())
@@ -49,7 +50,9 @@ def one(tmp: Path, n: int, k: int, seconds: float) -> dict[str, Any]:
     rss = [a["rss_mb"] for a in ag.values()]
     uavs_per_proc = [min(k, n - j) for j in range(0, n, k)]
     met = 1.0 - miss / max(1, steps + miss)
-    return {"n": n, "k": k, "processes": len(uavs_per_proc), "reported": len(ag),
+    lat = rt.get("leader_state_latency_us") or {}
+    return {"n": n, "k": k, "wire": wire, "processes": len(uavs_per_proc), "reported": len(ag),
+            "late_ticks": rt.get("late_ticks"), "latency_us": lat,
             "deadlines_met": round(met, 5), "ok": met >= 0.99 and len(ag) == n,
             "cpu_per_uav_pct": round(statistics.mean(per_proc) / k, 2) if per_proc else None,
             "rss_per_process_mb": round(statistics.mean(rss), 1),
@@ -60,32 +63,36 @@ def one(tmp: Path, n: int, k: int, seconds: float) -> dict[str, Any]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--cases", default="21:1,21:7,21:21,51:17,51:51,101:25",
-                    help="comma-separated N:K (N UAVs, K per agent process)")
+    ap.add_argument("--cases", default="21:1,21:7,21:21,51:17,51:51,101:25,101:25:b",
+                    help="comma-separated N:K or N:K:b (N UAVs, K per agent process, b: batched wire)")
     ap.add_argument("--seconds", type=float, default=15.0)
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-compose-") as d:
         for case in args.cases.split(","):
-            n, k = (int(x) for x in case.split(":"))
-            print(f"N={n} K={k} ...", flush=True)
-            rows.append(one(Path(d), n, k, args.seconds))
+            parts = case.split(":")
+            n, k = int(parts[0]), int(parts[1])
+            wire = "batched" if parts[2:] == ["b"] else "per-uav"
+            print(f"N={n} K={k} {wire} ...", flush=True)
+            rows.append(one(Path(d), n, k, args.seconds, wire))
             print(rows[-1], flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "cpus": os.cpu_count(),
                                    "rows": rows}, indent=2) + "\n")
     print()
-    print("| UAVs | UAVs per process | processes | deadlines met | agent CPU per UAV | RSS per process / per UAV | "
-          "world CPU | verdict |")
-    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    print("| UAVs | UAVs per process | wire | processes | deadlines met | agent CPU per UAV | "
+          "RSS per process / per UAV | world CPU | world late ticks | leader state p50 / p99 | verdict |")
+    print("| ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for r in rows:
         if "deadlines_met" not in r:
-            print(f"| {r['n']} | {r['k']} | - | run failed | | | | |")
+            print(f"| {r['n']} | {r['k']} | {r['wire']} | - | run failed | | | | | | |")
             continue
-        print(f"| {r['n']} | {r['k']} | {r['processes']} | {100 * r['deadlines_met']:.2f} % | "
+        print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['processes']} | {100 * r['deadlines_met']:.2f} % | "
               f"{r['cpu_per_uav_pct']:.2f} % of a core | "
               f"{r['rss_per_process_mb']:.0f} / {r['rss_per_uav_mb']:.1f} MiB | "
-              f"{r['world_cpu_pct']:.0f} % | {r['verdict']} |")
+              f"{r['world_cpu_pct']:.0f} % | {r['late_ticks']} | "
+              f"{r['latency_us'].get('p50', 0) / 1e3:.1f} / {r['latency_us'].get('p99', 0) / 1e3:.1f} ms | "
+              f"{r['verdict']} |")
     print(f"\nwritten: {RESULTS.relative_to(ROOT)}")
     return 0
 

@@ -45,6 +45,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    "join); by default it is secured with keys made for the run")
     p.add_argument("--agents-per-process", type=int, default=1, metavar="K",
                    help="multi-process: K UAV agents in each agent process (default 1: one process per UAV)")
+    p.add_argument("--wire", choices=("per-uav", "batched"), default="per-uav",
+                   help="multi-process: per-uav (default) poses and commands on each UAV's keys; batched: "
+                        "one message per agent process and tick each way (docs/PROTOCOL.md)")
     p.set_defaults(func=cmd_run)
 
 
@@ -134,7 +137,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     done = run(s, engine, out, argv=argv, figures=not args.no_figures, record=not args.no_record,
                rerun=args.rerun, timeout_s=args.timeout_s, on_start=announce,
-               secure=not args.insecure, agents_per_process=args.agents_per_process)
+               secure=not args.insecure, agents_per_process=args.agents_per_process, wire=args.wire)
     assert done.out is not None
     if args.quiet:
         print(done.out)

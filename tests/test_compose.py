@@ -39,18 +39,20 @@ def test_parse_ids_refuses_bad_text(text: str) -> None:
 def test_group_ids_in_formation_order() -> None:
     assert group_ids([1, 2, 3, 4, 5, 6, 7], 3) == [(1, 2, 3), (4, 5, 6), (7,)]
     assert group_ids([1, 2], 5) == [(1, 2)]
-    assert group_role((4,)) == "uav-4" and group_role((1, 2, 3)) == "uavs-1_2_3"
+    assert group_role((4,)) == "uav-4" and group_role((1, 2, 3)) == "uavs-1-3"
     with pytest.raises(ConfigError):
         group_ids([1, 2], 0)
 
 
 def test_acl_of_a_group_is_exactly_its_uavs_roles() -> None:
     a = acl([1, 2, 3, 4, 5], run="r", groups=[(2, 3)])
-    assert "uavs-2_3" in {s["id"] for s in a["subjects"]}
+    assert "uavs-2-3" in {s["id"] for s in a["subjects"]}
     policy = {p["id"]: set(p["rules"]) for p in a["policies"]}
     own = {f"uav-{u}-{w}" for u in (2, 3) for w in ("put", "token", "own", "faults")}
-    assert policy["uavs-2_3"] == {"receive", "uav-read", "uav-watch", "uav-ask"} | own
-    assert roles([1, 2], [(1, 2)])[-1] == "uavs-1_2"
+    assert policy["uavs-2-3"] == {"receive", "uav-read", "uav-watch", "uav-ask", "uavs-2-3-batch-put",
+                                  "uavs-2-3-batch-own"} | own
+    assert roles([1, 2], [(1, 2)])[-1] == "uavs-1-2"
+    assert group_role(tuple(range(1, 301))) == "uavs-1-300"  # a file name even for hundreds
 
 
 # ------------------------------------------------------------------ the router enforces it
@@ -73,7 +75,7 @@ def group_router(tmp_path: Path) -> Any:
 
 @pytest.mark.timeout(60)
 def test_a_composed_role_puts_its_uavs_keys_and_no_other(group_router: Any) -> None:
-    world, grp = group_router("world"), group_router("uavs-2_3")
+    world, grp = group_router("world"), group_router("uavs-2-3")
     sink = Sink(world, f"{K.prefix}/**")
     until_heard(grp, K.state(2), sink, b"two")
     grp.put(K.state(3), b"three")  # its other UAV: allowed
@@ -109,7 +111,7 @@ def test_lockstep_composed_equals_the_inprocess_engine(faults: list[str], tmp_pa
     m = metrics(out)
     assert sorted(m["runtime"]["agents"]) == [str(u) for u in range(1, 8)]  # a report per UAV
     assert sorted(p.name for p in (out / "logs").iterdir() if p.name.startswith("agent")) == [
-        "agent-7.log", "agents-1_2_3.log", "agents-4_5_6.log"]
+        "agent-7.log", "agents-1-3.log", "agents-4-6.log"]
     if faults:  # the layer dropped states, as in the in-process engine (the trajectories agree)
         assert m["lost_messages"] > 0, m["lost_messages"]
 

@@ -82,7 +82,8 @@ def test_acl_default_deny_and_one_policy_per_role() -> None:
     assert a["enabled"] and a["default_permission"] == "deny"
     assert {s["id"] for s in a["subjects"]} == {"world", "launcher", "monitor", "uav-1", "uav-2"}
     rules = {r["id"]: r for r in a["rules"]}
-    assert rules["uav-2-put"]["key_exprs"] == ["swarm/r/uav/2/state", "swarm/r/uav/2/cmd", "swarm/r/uav/2/report"]
+    assert rules["uav-2-put"]["key_exprs"] == ["swarm/r/uav/2/state", "swarm/r/uav/2/cmd", "swarm/r/uav/2/report",
+                                              "swarm/r/group/2/cmds"]
     assert rules["uav-2-token"]["key_exprs"] == ["swarm/r/alive/uav/2"]
     policy = {p["id"]: p["rules"] for p in a["policies"]}
     assert not any("put" in rules[r]["messages"] and rules[r]["flows"] == ["ingress"] for r in policy["monitor"])

@@ -146,3 +146,27 @@ class RunConfig:
     formation: dict[str, Any]  # Formation.to_toml_dict()
     ids: tuple[int, ...]  # UAV ids in formation order
     tick: int = 0  # the world's tick when it answered (0 before the run starts)
+    wire: str = "per-uav"  # "per-uav" | "batched" (docs/PROTOCOL.md, "Batched wire")
+    groups: tuple[tuple[int, ...], ...] = ()  # batched: the UAVs of each agent process
+
+
+@dataclass(frozen=True)
+class PoseBatch:
+    """Batched wire (key ``group/<ids>/poses``): the world's tick-``seq`` poses (and, with
+    the safety filter on, neighbours) of the UAVs of one agent process, each entry what
+    its per-UAV message (``uav/<id>/pose``, ``uav/<id>/neighbors``) would carry."""
+
+    seq: int
+    t_s: float
+    poses: tuple[WorldPose, ...] = ()
+    neighbors: tuple[NeighborsMsg, ...] = ()
+
+
+@dataclass(frozen=True)
+class CommandBatch:
+    """Batched wire (key ``group/<ids>/cmds``): the commands of an agent process's UAVs, each
+    entry what its ``uav/<id>/cmd`` would carry."""
+
+    seq: int
+    t_s: float
+    cmds: tuple[CommandReport, ...] = ()

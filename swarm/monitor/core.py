@@ -25,8 +25,9 @@ from world.recorder import nominal_slots
 
 log = logging.getLogger(__name__)
 
-REJECT_KINDS = ("state", "cmd", "pose", "obstacles", "tick", "report", "unknown")
-RECEIVE_KINDS = ("state", "cmd", "pose", "obstacles", "tick", "report")
+REJECT_KINDS = ("state", "cmd", "pose", "obstacles", "neighbors", "tick", "report", "poses", "cmds",
+                "unknown")
+RECEIVE_KINDS = ("state", "cmd", "pose", "obstacles", "neighbors", "tick", "report", "poses", "cmds")
 WARN_FIRST = 20  # log the first rejections, then every 1000th
 HISTORY = 32  # states kept per UAV to draw the formation of one step
 
@@ -160,10 +161,13 @@ class MonitorCore:
             self._on_state(msg)
         elif kind == "cmd":
             self._on_cmd(msg)
+        elif kind == "cmds":  # the batched wire: an agent process's commands
+            for c in msg.cmds:
+                self._on_cmd(c)
         elif kind == "tick":
             self._on_tick(msg)
-        # pose, obstacles, report: validated and counted; the state and the world's
-        # config already hold what is drawn
+        # pose(s), obstacles, neighbors, report: validated and counted; the state and the
+        # world's config already hold what is drawn
 
     def on_alive(self, key: str, alive: bool) -> None:
         """A liveliness change under ``swarm/<run>/alive/**`` (history: PUT first)."""

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from swarm.core.errors import DecodeError, RuntimeFailure, SwarmError
-from swarm.core.messages import AgentReport
+from swarm.core.messages import AgentReport, CommandBatch, CommandReport, RunConfig
 from swarm.runtime.agent_node import AgentNode, Outputs, node_from_config
 from swarm.runtime.lifecycle import die_with_parent, parent_alive, until_signal
 from swarm.wire import codec
@@ -47,9 +47,11 @@ class AgentOptions:
 class AgentShell:
     """Zenoh around an :class:`AgentNode`: subscribe, decode, feed, step, publish."""
 
-    def __init__(self, opts: AgentOptions, loop: asyncio.AbstractEventLoop) -> None:
+    def __init__(self, opts: AgentOptions, loop: asyncio.AbstractEventLoop,
+                 group: GroupWire | None = None) -> None:
         self.opts = opts
         self.loop = loop
+        self.group = group  # the process's batched wire, if the run uses it
         self.keys = Keys(opts.run)
         self.node: AgentNode | None = None
         self.mesh: Mesh | None = None
@@ -127,8 +129,7 @@ class AgentShell:
         self._on_data(key, payload, rx_ns)
 
     def _on_data(self, key: str, payload: bytes, rx_ns: int = 0) -> None:
-        node = self.node
-        if node is None:
+        if self.node is None:
             return
         loop_ns = time.time_ns()
         kind, uid = self.keys.parse(key)
@@ -136,6 +137,15 @@ class AgentShell:
             msg = codec.decode(kind, payload, sender=uid)
         except DecodeError as e:
             self._reject(e)
+            return
+        self.on_message(kind, msg, rx_ns, loop_ns, payload)
+
+    def on_message(self, kind: str, msg: Any, rx_ns: int = 0, loop_ns: int = 0,
+                   payload: bytes = b"") -> None:
+        """A decoded message for this UAV (from its own keys, or an entry of its process's
+        batch); ``payload``: its bytes (a leader's state: the fault layer may corrupt them)."""
+        node = self.node
+        if node is None:
             return
         if kind == "state":
             if msg.wall_ns:
@@ -202,7 +212,11 @@ class AgentShell:
         """State first (followers wait for it), stamped with the wall clock at publish."""
         state = dataclasses.replace(out.state, wall_ns=time.time_ns())
         self._pub_state.put(codec.encode(state))
-        self._pub_cmd.put(codec.encode(out.cmd))
+        if self._pub_cmd is not None:
+            self._pub_cmd.put(codec.encode(out.cmd))
+        else:
+            assert self.group is not None
+            self.group.put_cmd(self, out.cmd)
 
     def _republish(self) -> None:
         node = self.node
@@ -291,17 +305,23 @@ class AgentShell:
             except TimeoutError:
                 raise RuntimeFailure(f"no world for run {opts.run!r} within {opts.timeout_s:g} s "
                                      f"(key {keys.alive_world})") from None
-            node = await self._fetch_config()
+            node, cfg = await self._fetch_config()
+            batched = cfg.wire == "batched"
+            if batched:  # poses and commands through the process's batches
+                if self.group is None:
+                    raise RuntimeFailure("the run uses the batched wire, which this process cannot join")
+                self.group.attach(cfg, node.lockstep)
             # lockstep: nothing may be lost; realtime: the newest command and state win
-            self._pub_cmd = mesh.publisher(keys.cmd(opts.uav), reliable=node.lockstep)
+            self._pub_cmd = None if batched else mesh.publisher(keys.cmd(opts.uav), reliable=node.lockstep)
             self._pub_state = mesh.publisher(keys.state(opts.uav), reliable=node.lockstep)
             self._pub_report = mesh.publisher(keys.report(opts.uav), reliable=True)
             self.node = node
             # lockstep: every message, in order; realtime: the newest per key
             every = node.lockstep
-            mesh.subscribe(keys.pose(opts.uav), self._on_data, every=every)
+            if not batched:
+                mesh.subscribe(keys.pose(opts.uav), self._on_data, every=every)
             mesh.subscribe(keys.obstacles(opts.uav), self._on_data, every=every)
-            if node.safety:  # the other UAVs it senses: the safety filter's input
+            if node.safety and not batched:  # the other UAVs it senses: the safety filter's input
                 mesh.subscribe(keys.neighbors(opts.uav), self._on_data, every=every)
             mesh.subscribe(keys.tick, self._on_data, every=every)
             for lid in node.listen:  # its leaders, and those re-parenting can give it
@@ -354,7 +374,7 @@ class AgentShell:
                 self.finished.set()
                 return
 
-    async def _fetch_config(self) -> AgentNode:
+    async def _fetch_config(self) -> tuple[AgentNode, RunConfig]:
         assert self.mesh is not None
         deadline = self.loop.time() + self.opts.timeout_s
         last_err = "no reply"
@@ -367,14 +387,94 @@ class AgentShell:
                                               min(2.0, left))
             for p, replier in replies:
                 try:
-                    node = node_from_config(codec.decode("config", p), self.opts.uav)
+                    cfg = codec.decode("config", p)
+                    node = node_from_config(cfg, self.opts.uav)
                     self.world_id = replier
-                    return node
+                    return node, cfg
                 except DecodeError as e:
                     last_err = str(e)
                     self._reject(e)
                 except SwarmError as e:
                     raise RuntimeFailure(str(e)) from None
+
+
+class GroupWire:
+    """The batched wire of one agent process (docs/PROTOCOL.md, "Batched wire"): one
+    subscription to its group's poses, whose entries go to each UAV's shell as its own
+    ``uav/<id>/pose`` and ``uav/<id>/neighbors`` would, and one publisher of its group's
+    commands. Lockstep: the batch of tick k goes out once every agent of the process has
+    its command of tick k (again if the world repeats the tick). Realtime (each agent on
+    its own timer): once every agent has a new command since the last batch, or one
+    control period after the first of them, whichever is first."""
+
+    def __init__(self, shells: Sequence[AgentShell], mesh: Mesh) -> None:
+        self.shells = {sh.opts.uav: sh for sh in shells}
+        self.mesh = mesh
+        self.gid: str | None = None
+        self.group: tuple[int, ...] = ()
+        self.lockstep = True
+        self.period_s = 0.02
+        self._pub: Any = None
+        self._latest: dict[int, CommandReport] = {}
+        self._fresh: set[int] = set()
+        self._timer: asyncio.TimerHandle | None = None
+
+    def attach(self, cfg: RunConfig, lockstep: bool) -> None:
+        """Join the run's batched wire (once per process; every agent's token comes after)."""
+        if self.gid is not None:
+            return
+        mine = set(self.shells)
+        group = next((g for g in cfg.groups if set(g) == mine), None)
+        if group is None:
+            raise RuntimeFailure(f"the run uses the batched wire with groups {[list(g) for g in cfg.groups]}: "
+                                 f"none is this process's UAVs {sorted(mine)}")
+        self.group, self.gid, self.lockstep = tuple(group), codec.group_key(group), lockstep
+        rate = cfg.scenario.get("control", {}).get("rate_hz") if isinstance(cfg.scenario, dict) else None
+        self.period_s = 1.0 / float(rate) if isinstance(rate, int | float) and rate > 0 else self.period_s
+        keys = self.mesh.keys
+        self._pub = self.mesh.publisher(keys.group(self.gid, "cmds"), reliable=lockstep)
+        self.mesh.subscribe(keys.group(self.gid, "poses"), self.on_data, every=lockstep)
+        log.info("batched wire: group %s", self.gid)
+
+    def _first(self) -> AgentShell:
+        return self.shells[self.group[0]] if self.group else next(iter(self.shells.values()))
+
+    def on_data(self, key: str, payload: bytes, rx_ns: int = 0) -> None:
+        loop_ns = time.time_ns()
+        try:
+            batch = codec.decode("poses", payload, group=self.group)
+        except DecodeError as e:
+            self._first()._reject(e)
+            return
+        for nb in batch.neighbors:  # before the pose: a lockstep agent steps on its pose
+            self.shells[nb.uav].on_message("neighbors", nb, rx_ns, loop_ns)
+        for pose in batch.poses:
+            self.shells[pose.uav].on_message("pose", pose, rx_ns, loop_ns)
+
+    def _live(self) -> list[int]:
+        return [u for u in self.group if (sh := self.shells[u]).node is not None and not sh.finished.is_set()]
+
+    def put_cmd(self, sh: AgentShell, cmd: CommandReport) -> None:
+        self._latest[cmd.uav] = cmd
+        self._fresh.add(cmd.uav)
+        live = self._live()
+        if self.lockstep:
+            if all(u in self._latest and self._latest[u].seq == cmd.seq for u in live):
+                self._flush()
+        elif self._fresh.issuperset(live):
+            self._flush()
+        elif self._timer is None:
+            self._timer = sh.loop.call_later(self.period_s, self._flush)
+
+    def _flush(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        cmds = tuple(self._latest[u] for u in self.group if u in self._latest and u in self._fresh)
+        self._fresh.clear()
+        if cmds and self._pub is not None:
+            seq = max(c.seq for c in cmds)
+            self._pub.put(codec.encode(CommandBatch(seq, max(c.t_s for c in cmds), cmds)))
 
 
 def _rss_mb() -> float:
@@ -390,9 +490,12 @@ async def _amain(group: Sequence[AgentOptions]) -> int:
     each its own node, keys, token and report; the exit status is the worst of theirs."""
     loop = asyncio.get_running_loop()
     o = group[0]
-    shells = [AgentShell(opts, loop) for opts in group]
-    mesh = Mesh.open(shells[0].keys, loop, connect=o.connect, lease_ms=o.lease_ms,
+    mesh = Mesh.open(Keys(o.run), loop, connect=o.connect, lease_ms=o.lease_ms,
                      connect_timeout_ms=int(o.timeout_s * 1000), key=o.key)
+    shells: list[AgentShell] = []
+    wire = GroupWire(shells, mesh)
+    shells += [AgentShell(opts, loop, wire) for opts in group]
+    wire.shells = {sh.opts.uav: sh for sh in shells}
 
     def on_error(e: BaseException) -> None:  # a handler raised (of which agent is not known)
         for sh in shells:

@@ -27,6 +27,7 @@ from swarm.runtime.agent_proc import AgentOptions, run_agents
 from swarm.runtime.lifecycle import setup_logging
 from swarm.runtime.router import DEFAULT_LISTEN, run_router
 from swarm.runtime.world_proc import WorldOptions, run_world
+from swarm.wire.codec import MAX_GROUP, WIRES
 from swarm.wire.keys import ALL_RUNS, group_ids, group_role, load_key, load_keyset, make_keys, parse_ids, roles
 from swarm.wire.transport import Keys, endpoints
 
@@ -73,6 +74,11 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--out", type=Path, default=None, help="write the run directory here")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--no-record", action="store_true")
+    p.add_argument("--wire", choices=WIRES, default="per-uav",
+                   help="per-uav (default): poses and commands on each UAV's keys; batched: one "
+                        "message per agent process and tick each way (needs --groups)")
+    p.add_argument("--groups", default=None, metavar="IDS;IDS...",
+                   help="batched wire: the UAVs of each agent process, e.g. '1-4;5-7' (every UAV once)")
     p.set_defaults(func=cmd_world)
 
     p = sub.add_parser("agent", help="the agent process of one UAV (or several) of a multi-process run")
@@ -140,10 +146,35 @@ def cmd_world(args: argparse.Namespace) -> int:
         key = load_key(args.key, user="world")
         if key.keyset is not None:
             key.keyset.check(s.flight_formation, args.run, "--key")
+    groups = parse_groups(args.groups, s.flight_formation.ids) if args.groups is not None else ()
+    if args.wire == "batched" and not groups:
+        raise ConfigError("--wire", "batched", "needs --groups (the UAVs of each agent process)")
+    if groups and args.wire != "batched":
+        raise ConfigError("--groups", args.groups, "only with --wire batched")
     opts = WorldOptions(engine=Engine(args.engine), run=args.run, connect=endpoints(args.connect),
                         out=args.out, argv=argv, figures=not args.no_figures,
-                        record=not args.no_record, timeout_s=args.timeout_s, key=key)
+                        record=not args.no_record, timeout_s=args.timeout_s, key=key,
+                        wire=args.wire, groups=groups)
     return run_world(s, opts)
+
+
+def parse_groups(text: str, ids: Any) -> tuple[tuple[int, ...], ...]:
+    """``1-4;5-7``: the UAVs of each agent process, which must name every UAV of the
+    formation exactly once (:class:`ConfigError` naming ``--groups`` otherwise)."""
+    groups = tuple(parse_ids(part, "--groups") for part in str(text).split(";") if part.strip())
+    flat = [u for g in groups for u in g]
+    want = [int(u) for u in ids]
+    if len(flat) != len(set(flat)):
+        raise ConfigError("--groups", text, "a UAV is in two groups")
+    if sorted(flat) != sorted(want):
+        missing = sorted(set(want) - set(flat))
+        extra = sorted(set(flat) - set(want))
+        raise ConfigError("--groups", text, (f"misses UAVs {missing}" if missing else "")
+                          + ("; " if missing and extra else "") + (f"names UAVs {extra} not in the formation"
+                                                                   if extra else ""))
+    if any(len(g) > MAX_GROUP for g in groups):
+        raise ConfigError("--groups", text, f"at most {MAX_GROUP} UAVs in a group")
+    return groups
 
 
 def cmd_agent(args: argparse.Namespace) -> int:

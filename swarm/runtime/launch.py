@@ -313,7 +313,7 @@ def _remove_stale_keys(base: Path) -> None:
 def run_multiprocess(s: Scenario, *, engine: Engine, out: Path, argv: list[str], figures: bool = True,
                      record: bool = True, rerun: str | None = None,
                      timeout_s: float = 60.0, secure: bool = True,
-                     agents_per_process: int = 1) -> dict[str, Any]:
+                     agents_per_process: int = 1, wire: str = "per-uav") -> dict[str, Any]:
     """Run ``s`` as separate processes over Zenoh and write the run directory ``out``;
     returns its metrics document. ``secure`` (the default) protects the run's router with
     credentials made for this run (:func:`run_keys`); ``agents_per_process`` UAV agents
@@ -327,7 +327,7 @@ def run_multiprocess(s: Scenario, *, engine: Engine, out: Path, argv: list[str],
         groups = group_ids(s.flight_formation.ids, agents_per_process)
         with run_keys(s, secure, [g for g in groups if len(g) > 1]) as kdir:
             asyncio.run(_launch(s, engine, out, argv, figures, record, rerun, timeout_s, kdir, holder,
-                                groups))
+                                groups, wire))
     finally:
         if "launch" in holder:
             holder["launch"].kill_all_now()
@@ -356,7 +356,8 @@ async def _read_ready(child: Child, timeout_s: float) -> str:
 
 async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figures: bool,
                   record: bool, rerun: str | None, timeout_s: float, kdir: Path | None,
-                  holder: dict[str, Any], groups: list[tuple[int, ...]] | None = None) -> None:
+                  holder: dict[str, Any], groups: list[tuple[int, ...]] | None = None,
+                  wire: str = "per-uav") -> None:
     loop = asyncio.get_running_loop()
     task = asyncio.current_task()
     assert task is not None
@@ -410,6 +411,9 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
                 wargs.append("--no-figures")
             if not record:
                 wargs.append("--no-record")
+            if wire == "batched":
+                wargs += ["--wire", "batched", "--groups",
+                          ";".join(",".join(str(u) for u in g) for g in groups or [(int(u),) for u in f.ids])]
             await launch.spawn("world", "world", wargs)
             if rerun is not None:
                 await _start_monitor(launch, endpoint, rerun, tmp, deadline, key_arg("monitor"))

@@ -13,6 +13,7 @@ writes the run directory in the in-process format, plus ``lost``,
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import math
 import resource
@@ -25,7 +26,7 @@ from typing import Any
 from swarm.core.config import Scenario
 from swarm.core.enums import Engine
 from swarm.core.errors import ConfigError, DecodeError, OutputError, RuntimeFailure
-from swarm.core.messages import NeighborsMsg, ObstaclesMsg, TickMsg, WorldPose
+from swarm.core.messages import NeighborsMsg, ObstaclesMsg, PoseBatch, TickMsg, WorldPose
 from swarm.output.rundir import write_run_dir
 from swarm.runtime.lifecycle import die_with_parent, until_signal
 from swarm.wire import codec
@@ -48,6 +49,8 @@ class WorldOptions:
     record: bool = True
     timeout_s: float = 60.0  # start-up: every agent's token within this
     key: Key | None = None  # credentials for a secured router
+    wire: str = "per-uav"  # or "batched": one message per agent process and tick each way
+    groups: tuple[tuple[int, ...], ...] = ()  # batched: the UAVs of each agent process
 
 
 class WorldShell:
@@ -63,11 +66,20 @@ class WorldShell:
         ids = self.node.ids
         # lockstep: nothing may be lost; realtime: poses drop under congestion (newest wins),
         # obstacle sets (sent on change) and ticks never do
-        self._pub_pose = {u: mesh.publisher(self.keys.pose(u), reliable=lockstep) for u in ids}
+        self.batched = opts.wire == "batched"
+        per_uav = () if self.batched else ids
+        self._pub_pose = {u: mesh.publisher(self.keys.pose(u), reliable=lockstep) for u in per_uav}
         self._pub_obs = {u: mesh.publisher(self.keys.obstacles(u), reliable=True) for u in ids}
-        self._pub_nb = ({u: mesh.publisher(self.keys.neighbors(u), reliable=lockstep) for u in ids}
+        self._pub_nb = ({u: mesh.publisher(self.keys.neighbors(u), reliable=lockstep) for u in per_uav}
                         if s.safety.enabled else {})
         self._pub_tick = mesh.publisher(self.keys.tick, reliable=True)
+        # the batched wire (docs/PROTOCOL.md, "Batched wire"): the node's per-UAV poses and
+        # neighbours of a tick go out as one message per agent process, before the tick
+        self.groups = opts.groups
+        self._group_of = {u: codec.group_key(g) for g in opts.groups for u in g} if self.batched else {}
+        self._pub_group = {gid: mesh.publisher(self.keys.group(gid, "poses"), reliable=lockstep)
+                           for gid in dict.fromkeys(self._group_of.values())}
+        self._batch: dict[str, tuple[list[WorldPose], list[NeighborsMsg]]] = {}
         self._wake: asyncio.Future[None] | None = None
         self._bg: set[asyncio.Task[Any]] = set()
         self.error: BaseException | None = None
@@ -83,6 +95,15 @@ class WorldShell:
             kind, _, msg = codec.decode_keyed(self.keys.parse(key), key, payload, node.index)
         except DecodeError as e:
             node.on_reject(e.kind, str(e))
+            return
+        if kind == "poses":  # the world's own batches (a monitor's kind): not its input
+            return
+        if kind == "cmds":  # one agent process's commands: each as its uav/<id>/cmd would be
+            now = self.loop.time()
+            wake = False
+            for c in msg.cmds:
+                wake = node.on_message("cmd", c, now=now) or wake
+            self._poke(wake)
             return
         self._poke(node.on_message(kind, msg, now=self.loop.time()))
 
@@ -100,7 +121,10 @@ class WorldShell:
 
     def on_query(self, query: Any, _: None) -> None:
         try:
-            query.reply(self.keys.config, codec.encode(self.node.config_reply()))
+            cfg = self.node.config_reply()
+            if self.batched:
+                cfg = dataclasses.replace(cfg, wire="batched", groups=self.groups)
+            query.reply(self.keys.config, codec.encode(cfg))
         finally:
             query.drop()
 
@@ -109,13 +133,23 @@ class WorldShell:
         if isinstance(a, Send):
             m = a.msg
             if isinstance(m, WorldPose):
-                self._pub_pose[m.uav].put(codec.encode(m))
+                if self.batched:
+                    self._batch.setdefault(self._group_of[m.uav], ([], []))[0].append(m)
+                else:
+                    self._pub_pose[m.uav].put(codec.encode(m))
             elif isinstance(m, ObstaclesMsg):
                 self._pub_obs[m.uav].put(codec.encode(m))
             elif isinstance(m, NeighborsMsg):
-                self._pub_nb[m.uav].put(codec.encode(m))
+                if self.batched:
+                    self._batch.setdefault(self._group_of[m.uav], ([], []))[1].append(m)
+                else:
+                    self._pub_nb[m.uav].put(codec.encode(m))
             else:
                 assert isinstance(m, TickMsg)
+                if self._batch:
+                    for gid, (poses, nbs) in self._batch.items():
+                        self._pub_group[gid].put(codec.encode(PoseBatch(m.seq, m.t_s, tuple(poses), tuple(nbs))))
+                    self._batch = {}
                 self._pub_tick.put(codec.encode(m))
         elif isinstance(a, AskLauncher):
             self._background(self._ask_launcher(a))

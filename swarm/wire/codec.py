@@ -29,9 +29,11 @@ from swarm.core.faults_config import LINK_COUNTERS
 from swarm.core.formation import formation_from_dict
 from swarm.core.messages import (
     AgentReport,
+    CommandBatch,
     CommandReport,
     NeighborsMsg,
     ObstaclesMsg,
+    PoseBatch,
     RunConfig,
     StateMsg,
     TickMsg,
@@ -39,7 +41,7 @@ from swarm.core.messages import (
 )
 from swarm.core.obstacles import MAX_PATH_POINTS, MAX_VERTICES, path_problem, polygon_problem, velocity_problem
 
-SCHEMA_VERSION = 4  # 3: neighbors, cmd.safety; 4: obstacle motion, tick.rejoining
+SCHEMA_VERSION = 5  # 3: neighbors, cmd.safety; 4: obstacle motion, tick.rejoining; 5: batched wire
 MAX_ITEMS = 4096  # longest list (obstacles, ids, samples) accepted
 UINT_MAX = 2**31 - 1  # every integer field (ids, ticks, counts) at most this
 UINT63_MAX = 2**63 - 1  # the wall clock (ns) at most this
@@ -49,14 +51,17 @@ MAX_ABS = 1e9  # every float at most this in magnitude (m, rad, s, m/s, ...)
 # report carries two samples of at most 2000 latencies; a config a whole formation)
 MAX_BYTES = {"state": 2048, "cmd": 2048, "pose": 2048, "obstacles": 1 << 19, "tick": 1 << 16,
              "neighbors": 1 << 18,
-             "report": 1 << 17, "config": 1 << 19, "faults": 1 << 19}
+             "report": 1 << 17, "config": 1 << 19, "faults": 1 << 19,
+             "poses": 1 << 23, "cmds": 1 << 21}
+WIRES = ("per-uav", "batched")
+MAX_GROUP = 1024  # UAVs of one agent process on the batched wire
 MAX_PAYLOAD_BYTES = max(MAX_BYTES.values())
 
 _MODES = frozenset(int(m) for m in Mode)
 
 
 Message = (StateMsg | CommandReport | WorldPose | ObstaclesMsg | NeighborsMsg | TickMsg | AgentReport
-           | RunConfig)
+           | RunConfig | PoseBatch | CommandBatch)
 
 # ------------------------------------------------------------------ field checks
 Check = Callable[[str, str, Any], Any]
@@ -211,6 +216,50 @@ def _obstacles(kind: str, name: str, v: Any) -> tuple[dict[str, Any], ...]:
     return tuple(out)
 
 
+def _entries(entry_kind: str) -> Check:
+    """A list of per-UAV entries (maps of the fields of ``entry_kind``, without the
+    envelope), each checked as that kind's message is."""
+    def check(kind: str, name: str, v: Any) -> tuple[Any, ...]:
+        items = _list(kind, name, v)
+        if len(items) > MAX_GROUP:
+            raise DecodeError(kind, name, f"more than {MAX_GROUP} entries")
+        cls, spec = _SPECS[entry_kind]
+        allowed = _NAMES[entry_kind] - {"v", "kind"}
+        out = []
+        for j, e in enumerate(items):
+            f = f"{name}[{j}]"
+            if type(e) is not dict:
+                raise DecodeError(kind, f, f"must be a map, got {type(e).__name__}")
+            for k in e:
+                if k not in allowed:
+                    raise DecodeError(kind, f"{f}.{k!s:.40}", "unknown field")
+            values = {}
+            for fname, fcheck in spec:
+                if fname not in e:
+                    raise DecodeError(kind, f"{f}.{fname}", "missing")
+                values[fname] = fcheck(kind, f"{f}.{fname}", e[fname])
+            if entry_kind == "neighbors":
+                try:
+                    _check_neighbors(values)
+                except DecodeError as err:
+                    raise DecodeError(kind, f"{f}.{err.field}", str(err).split(": ", 2)[-1]) from None
+            out.append(cls(**values))
+        return tuple(out)
+    return check
+
+
+def _groups(kind: str, name: str, v: Any) -> tuple[tuple[int, ...], ...]:
+    items = _list(kind, name, v)
+    return tuple(_uints(kind, f"{name}[{j}]", g) for j, g in enumerate(items))
+
+
+def _wire(kind: str, name: str, v: Any) -> str:
+    s = _str(kind, name, v)
+    if s not in WIRES:
+        raise DecodeError(kind, name, f"must be one of {', '.join(WIRES)}, got {s!r:.40}")
+    return s
+
+
 # kind -> (dataclass, ((field, check), ...)); field names are the dataclass's.
 _SPECS: dict[str, tuple[type, tuple[tuple[str, Check], ...]]] = {
     "state": (StateMsg, (("uav", _uint), ("seq", _uint), ("t_s", _float), ("x_m", _float),
@@ -235,8 +284,13 @@ _SPECS: dict[str, tuple[type, tuple[tuple[str, Check], ...]]] = {
                              ("latency_us", _floats), ("rx_latency_us", _floats),
                              ("corrupted", _uint), ("superseded", _uint))),
     "config": (RunConfig, (("run", _str), ("engine", _str), ("scenario", _map), ("source", _str),
-                           ("formation", _map), ("ids", _uints), ("tick", _uint))),
+                           ("formation", _map), ("ids", _uints), ("tick", _uint), ("wire", _wire),
+                           ("groups", _groups))),
 }
+_POSE_ENTRIES, _NB_ENTRIES, _CMD_ENTRIES = _entries("pose"), _entries("neighbors"), _entries("cmd")
+_SPECS["poses"] = (PoseBatch, (("seq", _uint), ("t_s", _float), ("poses", _POSE_ENTRIES),
+                               ("neighbors", _NB_ENTRIES)))
+_SPECS["cmds"] = (CommandBatch, (("seq", _uint), ("t_s", _float), ("cmds", _CMD_ENTRIES)))
 KINDS: tuple[str, ...] = tuple(_SPECS)
 _KIND_OF: dict[type, str] = {cls: k for k, (cls, _) in _SPECS.items()}
 _NAMES = {k: frozenset(n for n, _ in fs) | {"v", "kind"} for k, (_, fs) in _SPECS.items()}
@@ -247,7 +301,15 @@ _ENC: dict[Check, Callable[[Any], Any]] = {
     _map: dict,
     _uints: lambda v: [int(x) for x in v], _floats: lambda v: [float(x) for x in v],
     _obstacles: lambda v: [_enc_obstacle(o) for o in v],
+    _wire: str, _groups: lambda v: [[int(x) for x in g] for g in v],
+    _POSE_ENTRIES: lambda v: [_entry(m) for m in v], _NB_ENTRIES: lambda v: [_entry(m) for m in v],
+    _CMD_ENTRIES: lambda v: [_entry(m) for m in v],
 }
+
+
+def _entry(msg: Message) -> dict[str, Any]:
+    """A per-UAV message's fields (no envelope): one entry of a batch."""
+    return {name: _ENC[check](getattr(msg, name)) for name, check in _SPECS[kind_of(msg)][1]}
 
 
 def _enc_obstacle(o: dict[str, Any]) -> dict[str, Any]:
@@ -324,8 +386,10 @@ def unpack(kind: str, payload: bytes | bytearray | memoryview) -> dict[str, Any]
     return obj
 
 
-def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | None = None) -> Any:
-    """Decode and validate one message of ``kind``; ``sender`` is the id in its key (if any).
+def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | None = None,
+           group: tuple[int, ...] | None = None) -> Any:
+    """Decode and validate one message of ``kind``; ``sender`` is the id in its key (if any),
+    ``group`` the UAV ids in a batch's key (every entry must be one of them, once).
 
     Raises :class:`DecodeError` (``.kind``, ``.field``) on anything invalid.
     """
@@ -345,6 +409,8 @@ def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | 
         values[name] = check(kind, name, obj[name])
     if kind == "neighbors":
         _check_neighbors(values)
+    if kind in BATCH_KINDS:
+        _check_batch(kind, values, group)
     if sender is not None and values.get("uav", sender) != sender:
         raise DecodeError(kind, "uav",
                           f"sender id {values['uav']} does not match the key's id {sender}")
@@ -363,6 +429,29 @@ def _check_neighbors(m: dict[str, Any]) -> None:
         if len(m[name]) != 2 * len(ids):
             raise DecodeError("neighbors", name, f"must hold 2 numbers per id ({2 * len(ids)}), "
                               f"got {len(m[name])}")
+
+
+BATCH_KINDS = frozenset({"poses", "cmds"})
+
+
+def _check_batch(kind: str, m: dict[str, Any], group: tuple[int, ...] | None) -> None:
+    """Every entry of a batch for a UAV of its key's group, each at most once per list; a
+    pose or neighbours entry of the batch's tick, a command of at most it."""
+    if group is None:
+        raise DecodeError(kind, "key", "a batch needs the group of its key")
+    members = set(group)
+    for name in ("poses", "neighbors") if kind == "poses" else ("cmds",):
+        seen: set[int] = set()
+        for j, e in enumerate(m[name]):
+            if e.uav not in members:
+                raise DecodeError(kind, f"{name}[{j}].uav", f"{e.uav} is not in the key's group")
+            if e.uav in seen:
+                raise DecodeError(kind, f"{name}[{j}].uav", f"{e.uav} appears twice")
+            seen.add(e.uav)
+            # poses are of the batch's tick; commands of at most it (realtime agents step on
+            # their own clocks, each on its newest pose)
+            if e.seq != m["seq"] if kind == "poses" else e.seq > m["seq"]:
+                raise DecodeError(kind, f"{name}[{j}].seq", f"{e.seq} in a batch of tick {m['seq']}")
 
 
 def peek_seq(payload: bytes) -> int | None:
@@ -437,7 +526,53 @@ def decode_keyed(parsed: tuple[str, int | None], key: str, payload: bytes,
     kind, uid = parsed
     if kind == "unknown":
         raise DecodeError("unknown", "key", f"not a protocol key: {key[:120]!r}")
+    if kind in BATCH_KINDS:  # group/<ids>/<kind>: the group is in the key
+        group = group_of_key(key)
+        if group is None or not all(u in members for u in group):
+            raise DecodeError(kind, "key", f"not a group of the formation: {key[:120]!r}")
+        return kind, None, decode(kind, payload, group=group)
     msg = decode(kind, payload, sender=uid)
     if uid is not None and uid not in members:
         raise DecodeError(kind, "uav", f"{uid} is not in the formation")
     return kind, uid, msg
+
+
+def group_key(ids: tuple[int, ...] | list[int]) -> str:
+    """The canonical name of a group of UAVs, in its order: each maximal run of consecutive
+    ascending ids as ``a-b``, a lone id as ``a``, joined by ``_`` (``1-25``, ``3_7-9``).
+    The key segment of its batches and the suffix of its role (``uavs-1-25``): short for
+    the long groups of composed processes (a file name holds at most 255 bytes)."""
+    ids = [int(u) for u in ids]
+    out: list[str] = []
+    j = 0
+    while j < len(ids):
+        e = j
+        while e + 1 < len(ids) and ids[e + 1] == ids[e] + 1:
+            e += 1
+        out.append(str(ids[j]) if e == j else f"{ids[j]}-{ids[e]}")
+        j = e + 1
+    return "_".join(out)
+
+
+def _canonical_id(s: str) -> int | None:
+    ok = s.isdecimal() and s.isascii() and (s == "0" or s[0] != "0") and len(s) < 10
+    return int(s) if ok else None
+
+
+def group_of_key(key: str) -> tuple[int, ...] | None:
+    """The UAV ids of a ``.../group/<ids>/<kind>`` key in the canonical form of
+    :func:`group_key` (distinct, at most MAX_GROUP), or None."""
+    parts = key.split("/")
+    if len(parts) != 5 or parts[2] != "group" or not parts[3] or len(parts[3]) > 16 * MAX_GROUP:
+        return None
+    out: list[int] = []
+    for seg in parts[3].split("_"):
+        a, sep, b = seg.partition("-")
+        lo, hi = _canonical_id(a), _canonical_id(b) if sep else None
+        if lo is None or (sep and (hi is None or hi <= lo)):
+            return None
+        out += range(lo, (hi if hi is not None else lo) + 1)
+        if len(out) > MAX_GROUP:
+            return None
+    g = tuple(out)
+    return g if len(set(g)) == len(g) and group_key(g) == parts[3] else None

@@ -54,7 +54,8 @@ _ALL = ["put", "delete", "declare_subscriber", "query", "reply", "declare_querya
         "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
 # the router drops larger samples before forwarding them (decoders check again)
 SIZE_LIMITS = {"uav/*/state": 2048, "uav/*/cmd": 2048, "uav/*/pose": 2048,
-               "uav/*/obstacles": 1 << 19, "uav/*/neighbors": 1 << 18, "uav/*/report": 1 << 17, "world/tick": 1 << 16}
+               "uav/*/obstacles": 1 << 19, "uav/*/neighbors": 1 << 18, "uav/*/report": 1 << 17, "world/tick": 1 << 16,
+               "group/*/poses": 1 << 23, "group/*/cmds": 1 << 21}
 
 
 def uav_role(uid: int) -> str:
@@ -62,11 +63,14 @@ def uav_role(uid: int) -> str:
 
 
 def group_role(ids: Sequence[int]) -> str:
-    """The role of a process flying UAVs ``ids``: ``uav-<id>`` for one, ``uavs-3_4_5`` for
-    several (composed agents: ``swarm agent --id 3,4,5``)."""
+    """The role of a process flying UAVs ``ids``: ``uav-<id>`` for one, ``uavs-3-5`` for
+    several (composed agents: ``swarm agent --id 3,4,5``; ids named as
+    :func:`swarm.wire.codec.group_key` names them)."""
     if len(ids) == 1:
         return uav_role(ids[0])
-    return "uavs-" + "_".join(str(int(u)) for u in ids)
+    from swarm.wire.codec import group_key  # the group's canonical name (ranges: 3-12)
+
+    return "uavs-" + group_key(ids)
 
 
 def roles(ids: Iterable[int], groups: Sequence[Sequence[int]] = ()) -> list[str]:
@@ -118,7 +122,7 @@ def acl(ids: Sequence[int], run: str = ALL_RUNS, groups: Sequence[Sequence[int]]
         _rule("receive", _ALL, [f"{p}/**"], ("egress",)),
         # world
         _rule("world-put", ["put"], [f"{p}/uav/*/pose", f"{p}/uav/*/obstacles",
-                                           f"{p}/uav/*/neighbors", f"{p}/world/tick"]),
+                                           f"{p}/uav/*/neighbors", f"{p}/world/tick", f"{p}/group/*/poses"]),
         _rule("world-token", ["liveliness_token"], [f"{p}/alive/world", f"{p}/alive/world-id/*"]),
         _rule("world-config", ["declare_queryable", "reply"], [f"{p}/world/config"]),
         _rule("world-watch", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
@@ -148,10 +152,11 @@ def acl(ids: Sequence[int], run: str = ALL_RUNS, groups: Sequence[Sequence[int]]
     for u in ids:
         r = uav_role(u)
         rules += [
-            _rule(f"{r}-put", ["put"], [f"{p}/uav/{u}/state", f"{p}/uav/{u}/cmd", f"{p}/uav/{u}/report"]),
+            _rule(f"{r}-put", ["put"], [f"{p}/uav/{u}/state", f"{p}/uav/{u}/cmd", f"{p}/uav/{u}/report",
+                                        f"{p}/group/{u}/cmds"]),
             _rule(f"{r}-token", ["liveliness_token"], [f"{p}/alive/uav/{u}"]),
             _rule(f"{r}-own", ["declare_subscriber"], [f"{p}/uav/{u}/pose", f"{p}/uav/{u}/obstacles",
-                                                               f"{p}/uav/{u}/neighbors"]),
+                                                               f"{p}/uav/{u}/neighbors", f"{p}/group/{u}/poses"]),
             _rule(f"{r}-faults", ["declare_queryable", "reply"], [f"{p}/agent/{u}/faults"]),
         ]
         policies.append({"id": r, "rules": ["receive", "uav-read", "uav-watch", "uav-ask", f"{r}-put",
@@ -161,7 +166,11 @@ def acl(ids: Sequence[int], run: str = ALL_RUNS, groups: Sequence[Sequence[int]]
             continue
         own = [f"{uav_role(u)}-{what}" for u in g for what in ("put", "token", "own", "faults")]
         r = group_role(g)
-        policies.append({"id": r, "rules": ["receive", "uav-read", "uav-watch", "uav-ask", *own],
+        gid = r.removeprefix("uavs-")  # the batched wire's key of this group
+        rules += [_rule(f"{r}-batch-put", ["put"], [f"{p}/group/{gid}/cmds"]),
+                  _rule(f"{r}-batch-own", ["declare_subscriber"], [f"{p}/group/{gid}/poses"])]
+        policies.append({"id": r, "rules": ["receive", "uav-read", "uav-watch", "uav-ask", *own,
+                                            f"{r}-batch-put", f"{r}-batch-own"],
                          "subjects": [r]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}

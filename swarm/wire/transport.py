@@ -167,6 +167,11 @@ class Keys:
     def report(self, uid: int) -> str:
         return self.uav(uid, "report")
 
+    def group(self, gid: str, kind: str) -> str:
+        """A key of the batched wire: ``group/<gid>/poses`` or ``.../cmds`` (gid:
+        :func:`swarm.wire.codec.group_key`)."""
+        return f"{self.prefix}/group/{gid}/{kind}"
+
     @property
     def tick(self) -> str:
         return f"{self.prefix}/world/tick"
@@ -228,6 +233,8 @@ class Keys:
             return rest[2], -1  # a UAV key with a malformed id: its sender cannot match
         if rest == ["world", "tick"]:
             return "tick", None
+        if len(rest) == 3 and rest[0] == "group" and rest[2] in ("poses", "cmds"):
+            return rest[2], None  # the batched wire: the group is in rest[1] (codec.group_of_key)
         return "unknown", None
 
     def parse_alive(self, key: str) -> str | int | None:
