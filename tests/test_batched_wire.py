@@ -3,7 +3,8 @@ each agent process one ``group/<ids>/poses`` message per tick and gets one
 ``group/<ids>/cmds`` back. The codec's checks of the batches, the access control of a
 group's role on a real secured router, and real runs: lockstep equal to the in-process
 engine (with link faults and the safety filter, whose neighbours ride in the batch),
-realtime, and bad batches from a stranger on the mesh dropped and counted."""
+realtime (tests/test_compose.py), and bad batches from a stranger on the mesh dropped and
+counted."""
 
 from __future__ import annotations
 
@@ -158,19 +159,6 @@ def test_lockstep_batched_equals_the_inprocess_engine(sets: list[str], tmp_path:
     logs = {p.name: p.read_text() for p in (out / "logs").iterdir()}
     assert "batched wire: group 1-3" in logs["agents-1-3.log"]
     assert "batched wire: group 7" in logs["agent-7.log"]
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(180)
-def test_realtime_batched_all_in_one_process(tmp_path: Path, no_orphans: None) -> None:
-    out = tmp_path / "run"
-    res = swarm_run(out, "v-straight", "--engine", "realtime", "--agents-per-process", "5", "--wire", "batched",
-                    "--set", "duration_s=12", timeout_s=150)
-    assert res.returncode == 0, res.stderr
-    m = metrics(out)
-    assert m["verdict"]["status"] == "ok", m["verdict"]
-    assert sorted(m["runtime"]["agents"]) == ["1", "2", "3", "4", "5"]
-    assert m["final_max_deviation_m"] < 0.5
 
 
 @pytest.mark.slow

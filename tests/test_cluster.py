@@ -16,7 +16,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from conftest import child_env, free_port, swarm_cmd, wait_for
+from conftest import child_env, free_port, stop, swarm_cmd, wait_for
 
 pytest.importorskip("distributed")
 
@@ -182,13 +182,7 @@ def scheduler(tmp_path: Path) -> Iterator[str]:
         yield addr
     finally:
         for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+            stop(p, 20.0)
 
 
 def test_a_running_scheduler_and_its_workers(tmp_path: Path, scheduler: str, pool_results: Path) -> None:

@@ -136,9 +136,10 @@ def test_lockstep_301_uavs_in_7_processes_equals_the_inprocess_engine(tmp_path: 
 
 @pytest.mark.slow
 @pytest.mark.timeout(180)
-def test_realtime_all_agents_in_one_process(tmp_path: Path, no_orphans: None) -> None:
+@pytest.mark.parametrize("wire", ["per-uav", "batched"])
+def test_realtime_all_agents_in_one_process(wire: str, tmp_path: Path, no_orphans: None) -> None:
     out = tmp_path / "run"
-    res = swarm_run(out, "v-straight", "--engine", "realtime", "--agents-per-process", "5",
+    res = swarm_run(out, "v-straight", "--engine", "realtime", "--agents-per-process", "5", "--wire", wire,
                     "--set", "duration_s=12", timeout_s=150)
     assert res.returncode == 0, res.stderr
     m = metrics(out)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from conftest import ROOT, child_env, swarm_cmd, wait_for
+from conftest import ROOT, child_env, stop, swarm_cmd, wait_for
 from timeseries_util import assert_same_timeseries
 
 pytestmark = [pytest.mark.slow]
@@ -336,12 +336,6 @@ def test_dask_cluster_across_namespaces(prefix: str, tmp_path: Path) -> None:
                    for p in (tmp_path / "cluster" / "runs").glob("*.json")}
         assert workers == {f"tcp://{subnet}.2", f"tcp://{subnet}.3"}
     finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        for p in reversed(procs):
+            stop(p, 20.0)
         subprocess.run([str(SCRIPT), "--prefix", prefix, "--clean"], capture_output=True)
