@@ -19,9 +19,9 @@ import pytest
 
 from swarm.core.config import Scenario, load_scenario
 from swarm.core.enums import Engine
-from swarm.core.messages import AgentReport, ObstaclesMsg, TickMsg, WorldPose
+from swarm.core.messages import AgentReport, NeighborsMsg, ObstaclesMsg, TickMsg, WorldPose
 from swarm.engines.inproc import run_inprocess
-from swarm.runtime.agent_node import AgentNode, node_from_config
+from swarm.runtime.agent_node import AgentNode, GroupCore, node_from_config
 from swarm.wire import codec
 from world.node import RESEND_S, AskLauncher, CollectCounters, Send, WorldNode
 
@@ -36,6 +36,7 @@ class FakeBus:
     seed: int = 0
     drop_cmd_of: set[int] = field(default_factory=set)  # agents whose commands are never sent
     now: float = 0.0
+    groups: tuple[tuple[int, ...], ...] = ()  # composed processes: their agents step as one batch
 
     def __post_init__(self) -> None:
         self.f = self.s.flight_formation
@@ -49,6 +50,8 @@ class FakeBus:
         self.launcher: list[tuple[str, int]] = []
         for uid in self.f.ids:
             self.start_agent(uid)
+        self.cores = [GroupCore([self.nodes[u] for u in g]) for g in self.groups if len(g) > 1]
+        self.core_of = {nd.uav: c for c in self.cores for nd in c.nodes}
 
     def start_agent(self, uid: int) -> None:
         """A fresh agent process: it asks the world for its config now (the world's tick in
@@ -63,7 +66,7 @@ class FakeBus:
         self.world.on_alive(uid, False, now=self.now)
 
     # ---- the wire
-    def _world_sends(self, msg: ObstaclesMsg | WorldPose | TickMsg) -> None:
+    def _world_sends(self, msg: ObstaclesMsg | WorldPose | TickMsg | NeighborsMsg) -> None:
         kind = codec.kind_of(msg)
         payload = codec.encode(msg)
         self.sent.append(codec.decode(kind, payload))
@@ -81,6 +84,8 @@ class FakeBus:
                 node.on_tick(m)
             elif kind == "pose":
                 node.on_pose(m)
+            elif kind == "neighbors":
+                node.on_neighbors(m)
             else:
                 node.on_obstacles(m)
 
@@ -88,19 +93,28 @@ class FakeBus:
         stepped = True
         while stepped:
             ready = [u for u, n in self.nodes.items() if n.lockstep_ready()]
+            # a composed process steps all its agents at once, when the last one is ready
+            ready = [u for u in ready if u not in self.core_of or self.core_of[u].ready()]
             stepped = bool(ready)
             if ready:
                 uid = self.rnd.choice(ready)
-                out = self.nodes[uid].step_lockstep()
-                payload = codec.encode(out.state)
-                for v in self.followers[uid]:  # every agent that subscribed to uid's states
-                    if v in self.nodes and uid in self.nodes[v].listen:
-                        msg = codec.decode("state", payload, sender=uid)
-                        self.nodes[v].on_leader_state(msg, payload, now=msg.t_s)
-                self.world.on_message("state", codec.decode("state", payload, sender=uid), now=self.now)
-                if uid not in self.drop_cmd_of:
-                    cmd = codec.decode("cmd", codec.encode(out.cmd), sender=uid)
-                    self.world.on_message("cmd", cmd, now=self.now)
+                core = self.core_of.get(uid)
+                if core is None:
+                    self._publish(uid, self.nodes[uid].step_lockstep())
+                else:
+                    for nd, out in zip(core.nodes, core.step_lockstep(), strict=True):
+                        self._publish(nd.uav, out)
+
+    def _publish(self, uid: int, out: Any) -> None:
+        payload = codec.encode(out.state)
+        for v in self.followers[uid]:  # every agent that subscribed to uid's states
+            if v in self.nodes and uid in self.nodes[v].listen:
+                msg = codec.decode("state", payload, sender=uid)
+                self.nodes[v].on_leader_state(msg, payload, now=msg.t_s)
+        self.world.on_message("state", codec.decode("state", payload, sender=uid), now=self.now)
+        if uid not in self.drop_cmd_of:
+            cmd = codec.decode("cmd", codec.encode(out.cmd), sender=uid)
+            self.world.on_message("cmd", cmd, now=self.now)
 
     def _perform(self, a: Send | AskLauncher | CollectCounters) -> None:
         w = self.world
@@ -331,3 +345,25 @@ def test_in_memory_lockstep_reparenting_equals_inprocess(name: str, uav: int, fa
         live = {k: v for k, v in ref.extra["faults"]["links"].items() if int(k.split("->")[1]) != uav}
         assert mine["faults"]["links"] == live
         assert any(f"{a}->{b}" in live for a, b in ((1, 4), (2, 3)))
+
+
+GROUPS = {"hex-straight": ((1, 2, 3), (4, 5, 6), (7,)), "v-straight": ((2, 1, 5), (3, 4)),
+          "crossing": ((1, 2, 3, 4, 5),)}
+
+
+@pytest.mark.parametrize(("name", "sets"), [
+    ("hex-straight", ()), ("v-straight", ()), ("crossing", ()),
+    ("hex-straight", FAULTS), ("hex-straight", ("safety.enabled=true", "init.spread_m=15")),
+    ("v-straight", ("safety.enabled=true", "init.spread_m=15", *FAULTS)),
+])
+def test_composed_agents_stepping_as_one_batch_equal_inprocess_bit_for_bit(name: str, sets: tuple[str, ...]) -> None:
+    """A composed process's agents step as ONE batch (GroupCore): every member gets, bit
+    for bit, the command of its own batch of one: the in-process run, with groups whose
+    members sense different obstacles (hex-straight, crossing's moving pentagon), link
+    faults in every member's seam, and the safety filter (neighbours of every member in
+    one batch)."""
+    s = load_scenario(name, ["duration_s=12.0" if name != "crossing" else "duration_s=36.0", *sets])
+    bus = FakeBus(s, 4, groups=GROUPS[name])
+    assert bus.cores and all(nd.shared for c in bus.cores for nd in c.nodes)
+    w = bus.fly()
+    same_as_inprocess(s, w)

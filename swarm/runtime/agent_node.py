@@ -29,6 +29,7 @@ import numpy as np
 
 from faults.layer import DelayQueue, Delivery, FaultLayer, usable
 from swarm.core.agent import AgentBatch
+from swarm.core.agent.batch import StepOutput
 from swarm.core.agent.safety import Neighbors
 from swarm.core.config import Scenario
 from swarm.core.enums import Engine
@@ -117,6 +118,8 @@ class AgentNode:
         self.batch = AgentBatch.for_scenario(
             s, f, [self.index], track_staleness=realtime,
             dt_s=period if realtime and abs(period - s.dt_s) > 1e-12 else None)
+        self.row = 0  # this UAV's row in its batch (a group's shared batch: :class:`GroupCore`)
+        self.shared = False
         self.dt = s.dt_s
         own = tuple(sorted(set(f.leaders[self.index])))
         # re-parenting (docs/PROTOCOL.md, "Re-parenting"): the agent listens to the UAVs one
@@ -399,8 +402,9 @@ class AgentNode:
         then arrival."""
         if not self._pending:
             return
+        receiver = self.index if self.shared else None  # a shared batch: this member's copy only
         for d in self._pending.pop_due(now - transport_s + EPS_S):
-            self.batch.on_leader_state(d.msg, now=now)
+            self.batch.on_leader_state(d.msg, now=now, receiver=receiver)
 
     def next_due(self) -> float | None:
         return self._pending.next_due()
@@ -460,6 +464,13 @@ class AgentNode:
     def _step(self, pose: WorldPose, now: float, wall_ns: int) -> Outputs:
         b = self.batch
         b.on_pose(np.array([[pose.x_m, pose.y_m]]), np.array([pose.psi_rad]))
+        b.on_obstacles(self._obstacle_set(pose))
+        if self.safety:
+            b.on_neighbors(self._neighbors_at(pose.seq))
+        return self._emit(b.step(now=now), pose, wall_ns)
+
+    def _obstacle_set(self, pose: WorldPose) -> ObstacleSet:
+        """The obstacles in force, placed at the pose's t_k."""
         held = self.obstacles
         obs = held.obstacles if held is not None else ()
         if obs != self._obs_src:
@@ -468,25 +479,128 @@ class AgentNode:
             self._obs_set = self._obs_motion.at(pose.t_s)
         elif self._obs_motion.moving:  # where the world's obstacles are at the pose's t_k
             self._obs_set = self._obs_motion.at(pose.t_s)
-        b.on_obstacles(self._obs_set)
-        if self.safety:
-            b.on_neighbors(self._neighbors_at(pose.seq))
-        out = b.step(now=now)
+        return self._obs_set
+
+    def _emit(self, out: StepOutput, pose: WorldPose, wall_ns: int) -> Outputs:
+        """This UAV's command and state from its row of a batch's step."""
+        r = self.row
         self.steps += 1
-        u = out.cmd[0]
-        mode, a_m = int(out.mode[0]), float(out.a_m[0])
+        u = out.cmd[r]
+        mode, a_m = int(out.mode[r]), float(out.a_m[r])
         cmd = CommandReport(self.uav, pose.seq, pose.t_s, float(u[0]), float(u[1]), float(u[2]),
-                            mode, a_m, float(out.target[0, 0]), float(out.target[0, 1]),
-                            int(out.safety[0]) if out.safety is not None else 0)
+                            mode, a_m, float(out.target[r, 0]), float(out.target[r, 1]),
+                            int(out.safety[r]) if out.safety is not None else 0)
         stale: tuple[int, ...] = ()
-        if out.stale is not None and b.is_follower[0] and out.stale[0].any():  # formation order
-            gl = self.batch.leader_idx[0]
+        b = self.batch
+        if out.stale is not None and b.is_follower[r] and out.stale[r].any():  # formation order
+            gl = b.leader_idx[r]
             stale = tuple(self.f.ids[g] for g in sorted({int(gl[j]) for j in range(2)
-                                                         if out.stale[0, j]}))
+                                                         if out.stale[r, j]}))
         state = StateMsg(self.uav, pose.seq, pose.t_s, pose.x_m, pose.y_m, pose.psi_rad, a_m, mode,
                          stale, wall_ns)
         self.last = Outputs(cmd, state)
         return self.last
+
+
+class GroupCore:
+    """The agents of one composed process stepping as ONE batch (the in-process engine's
+    arithmetic, elementwise per member: each UAV gets the command it would get in a batch
+    of one). Each member keeps its own :class:`AgentNode`: its leaders' seam and fault
+    layer, its windows, its lockstep readiness, its outputs; the group feeds every
+    member's pose, obstacles and neighbours into the shared batch's rows and steps it
+    once (lockstep: when every member is ready; realtime: on one timer)."""
+
+    def __init__(self, nodes: list[AgentNode]) -> None:
+        nodes = sorted(nodes, key=lambda nd: nd.index)
+        n0 = nodes[0]
+        if any(nd.engine is not n0.engine for nd in nodes):
+            raise SwarmError("a group's agents fly one engine")
+        realtime = not n0.lockstep
+        period = 1.0 / n0.s.control.rate_hz
+        self.nodes = nodes
+        self.lockstep = n0.lockstep
+        self.batch = AgentBatch.for_scenario(
+            n0.s, n0.f, [nd.index for nd in nodes], track_staleness=realtime,
+            dt_s=period if realtime and abs(period - n0.s.dt_s) > 1e-12 else None)
+        for r, nd in enumerate(nodes):
+            nd.batch, nd.row, nd.shared = self.batch, r, True
+        self._flown: Links | None = None
+        self._obs_key: tuple[int, ...] = ()
+        self._obs: tuple[ObstacleSet, np.ndarray | None] = (ObstacleSet.empty(), None)
+
+    def ready(self) -> bool:
+        """Lockstep: every member holds what its tick k needs (:meth:`AgentNode.lockstep_ready`)."""
+        return all(nd.lockstep_ready() for nd in self.nodes)
+
+    def _fly(self) -> None:
+        links = self.nodes[0]._links_to_fly()  # from the tick lists: the same for every member
+        if self._flown is None or links is not self._flown:
+            self.batch.set_links(links)
+            self._flown = links
+        for nd in self.nodes:
+            nd._flown = nd._links_to_fly()
+
+    def _obstacles(self, poses: list[WorldPose]) -> tuple[ObstacleSet, np.ndarray | None]:
+        """The union of the members' obstacles (by id, the world's order) and which member
+        senses which (None: all the same set)."""
+        sets = [nd._obstacle_set(p) for nd, p in zip(self.nodes, poses, strict=True)]
+        key = tuple(id(x) for x in sets)
+        if key == self._obs_key and not any(nd._obs_motion.moving for nd in self.nodes):
+            return self._obs
+        first = sets[0]
+        if all(x is first or (np.array_equal(x.ids, first.ids) and not nd._obs_motion.moving)
+               for x, nd in zip(sets, self.nodes, strict=True)):
+            out: tuple[ObstacleSet, np.ndarray | None] = (first, None)
+        else:
+            by_id: dict[int, dict[str, Any]] = {}
+            for nd in self.nodes:
+                for o in nd._obs_src or ():
+                    by_id.setdefault(int(o["id"]), o)
+            ids = sorted(by_id)
+            union = ObstacleMotion.from_dicts([by_id[i] for i in ids], ids).at(poses[0].t_s)
+            sensed = np.zeros((len(self.nodes), len(ids)), dtype=bool)
+            col = {u: j for j, u in enumerate(ids)}
+            for r, x in enumerate(sets):
+                for u in x.ids.tolist():
+                    sensed[r, col[int(u)]] = True
+            out = (union, sensed)
+        self._obs_key, self._obs = key, out
+        return out
+
+    def _step(self, poses: list[WorldPose], now: float, wall_ns: int) -> list[Outputs]:
+        b = self.batch
+        b.on_pose(np.array([[p.x_m, p.y_m] for p in poses]), np.array([p.psi_rad for p in poses]))
+        b.on_obstacles(*self._obstacles(poses))
+        if self.nodes[0].safety:
+            parts = [nd._neighbors_at(p.seq) for nd, p in zip(self.nodes, poses, strict=True)]
+            b.on_neighbors(Neighbors(np.concatenate([np.full(x.row.size, r, dtype=int) for r, x in enumerate(parts)]),
+                                     np.concatenate([x.p for x in parts]), np.concatenate([x.v for x in parts])))
+        out = b.step(now=now)
+        return [nd._emit(out, p, wall_ns) for nd, p in zip(self.nodes, poses, strict=True)]
+
+    def step_lockstep(self, *, wall_ns: int = 0) -> list[Outputs]:
+        """Tick k of every member (all :meth:`ready`), in formation order."""
+        poses = [nd.pose for nd in self.nodes]
+        assert all(p is not None for p in poses)
+        now = poses[0].t_s  # type: ignore[union-attr]
+        self._fly()
+        for nd in self.nodes:
+            nd._feed(now, transport_s=nd.dt)
+        outs = self._step(poses, now, wall_ns)  # type: ignore[arg-type]
+        for nd in self.nodes:
+            nd.next_seq += 1
+        return outs
+
+    def step_realtime(self, now: float, *, wall_ns: int = 0) -> list[Outputs] | None:
+        """One control period of every member on the newest data (None before every
+        member has a pose)."""
+        poses = [nd.pose for nd in self.nodes]
+        if any(p is None for p in poses):
+            return None
+        self._fly()
+        for nd in self.nodes:
+            nd._feed(now)
+        return self._step(poses, now, wall_ns)  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------ config from the world

@@ -21,7 +21,7 @@ import numpy as np
 
 from swarm.core.errors import DecodeError, RuntimeFailure, SwarmError
 from swarm.core.messages import AgentReport, CommandBatch, CommandReport, RunConfig
-from swarm.runtime.agent_node import AgentNode, Outputs, node_from_config
+from swarm.runtime.agent_node import AgentNode, GroupCore, Outputs, node_from_config
 from swarm.runtime.lifecycle import die_with_parent, parent_alive, until_signal
 from swarm.wire import codec
 from swarm.wire.keys import Key
@@ -48,10 +48,11 @@ class AgentShell:
     """Zenoh around an :class:`AgentNode`: subscribe, decode, feed, step, publish."""
 
     def __init__(self, opts: AgentOptions, loop: asyncio.AbstractEventLoop,
-                 group: GroupWire | None = None) -> None:
+                 group: GroupWire | None = None, composer: Composer | None = None) -> None:
         self.opts = opts
         self.loop = loop
         self.group = group  # the process's batched wire, if the run uses it
+        self.composer = composer  # the process's agents stepping as one batch (several agents)
         self.keys = Keys(opts.run)
         self.node: AgentNode | None = None
         self.mesh: Mesh | None = None
@@ -179,8 +180,12 @@ class AgentShell:
                 return
         else:
             return
-        if node.lockstep and node.lockstep_ready():
-            self._step_lockstep()
+        if node.lockstep:
+            comp = self.composer
+            if comp is not None and comp.core is not None:
+                comp.note(node)
+            elif node.lockstep_ready():
+                self._step_lockstep()
 
     def _listen(self, node: AgentNode, lid: int) -> None:
         """Subscribe to leader ``lid``'s states (lockstep: every one, in order)."""
@@ -316,6 +321,8 @@ class AgentShell:
             self._pub_state = mesh.publisher(keys.state(opts.uav), reliable=node.lockstep)
             self._pub_report = mesh.publisher(keys.report(opts.uav), reliable=True)
             self.node = node
+            if self.composer is not None:  # the last agent of the process makes the group
+                self.composer.join(self, node)
             # lockstep: every message, in order; realtime: the newest per key
             every = node.lockstep
             if not batched:
@@ -332,9 +339,13 @@ class AgentShell:
             mesh.token(keys.alive_uav(opts.uav))  # readiness: everything above is declared
             log.info("uav %d up (run %s, %s, leaders %s)", opts.uav, opts.run, node.engine,
                      list(node.leaders) or "-")
-            # composed agents each keep their own timer (one timer stepping all of a
-            # process's agents back to back was measured worse: the last ones miss)
-            rt = None if node.lockstep else loop.create_task(self._realtime_loop())
+            # composed agents step as one batch on one timer (Composer); one agent alone
+            # keeps its own
+            grouped = self.composer is not None and self.composer.core is not None
+            rt = None if node.lockstep or grouped else loop.create_task(self._realtime_loop())
+            if grouped and not node.lockstep:
+                assert self.composer is not None
+                self.composer.start_realtime(loop)
             watch = loop.create_task(self._watch_parent())
             await self.finished.wait()
             for t in (rt, watch):
@@ -477,6 +488,96 @@ class GroupWire:
             self._pub.put(codec.encode(CommandBatch(seq, max(c.t_s for c in cmds), cmds)))
 
 
+class Composer:
+    """Several agents of one process stepping as one batch (:class:`GroupCore`): formed
+    when the last of them has its node (before its token: no tick comes before), then
+    lockstep steps every member at once when the last one is ready, and realtime steps
+    them all on one timer. Each agent still publishes its own state and command (or its
+    entries of the batched wire) and keeps its own report; a member's step time and
+    deadline misses are the group's."""
+
+    def __init__(self, shells: Sequence[AgentShell]) -> None:
+        self.shells = list(shells)
+        self.core: GroupCore | None = None
+        self._joined: dict[int, AgentNode] = {}
+        self._ready: set[int] = set()
+        self._by_uav: dict[int, AgentShell] = {}
+        self._rt: asyncio.Task[None] | None = None
+
+    def join(self, sh: AgentShell, node: AgentNode) -> None:
+        self._joined[node.uav] = node
+        self._by_uav[node.uav] = sh
+        if len(self._joined) == len(self.shells) and len(self.shells) > 1:
+            self.core = GroupCore(list(self._joined.values()))
+            log.info("%d agents step as one batch", len(self.shells))
+
+    def _live(self) -> list[AgentShell]:
+        return [sh for sh in self.shells if sh.node is not None and not sh.finished.is_set()]
+
+    def note(self, node: AgentNode) -> None:
+        """Lockstep: ``node`` got a message; once every live member is ready, step them."""
+        core = self.core
+        assert core is not None
+        if node.uav in self._ready or not node.lockstep_ready():
+            return
+        self._ready.add(node.uav)
+        live = self._live()
+        if len(self._ready) < len(live) or any(sh.opts.uav not in self._ready for sh in live):
+            return
+        if len(live) != len(core.nodes):  # a member left (the run is ending): no group step
+            return
+        self._ready.clear()
+        t0 = time.perf_counter()
+        outs = core.step_lockstep()
+        for nd, out in zip(core.nodes, outs, strict=True):
+            self._by_uav[nd.uav]._publish(out)
+        dt = time.perf_counter() - t0
+        for nd in core.nodes:
+            sh = self._by_uav[nd.uav]
+            sh._step_s.append(dt)
+            sh._mark_step()
+
+    def start_realtime(self, loop: asyncio.AbstractEventLoop) -> None:
+        if self._rt is None and all(sh.node is not None for sh in self.shells):
+            self._rt = loop.create_task(self._realtime_loop(loop))
+
+    async def _realtime_loop(self, loop: asyncio.AbstractEventLoop) -> None:
+        core = self.core
+        assert core is not None
+        first = self.shells[0]
+        assert first.node is not None
+        period = 1.0 / first.node.s.control.rate_hz
+        t0 = loop.time()
+        j = 0
+        while self._live():
+            j += 1
+            due = t0 + j * period
+            await asyncio.sleep(max(0.0, due - loop.time()))
+            woke = loop.time()
+            if woke >= due + period:  # overslept whole periods: each one missed its deadline
+                skipped = int((woke - due) / period)
+                for sh in self.shells:
+                    sh.deadline_misses += skipped
+                j += skipped
+                due = t0 + j * period
+            live = self._live()
+            if len(live) != len(core.nodes):
+                break
+            c0 = time.perf_counter()
+            outs = core.step_realtime(live[0]._sim_now())
+            if outs is None:
+                continue
+            for nd, out in zip(core.nodes, outs, strict=True):
+                self._by_uav[nd.uav]._publish(out)
+            dt = time.perf_counter() - c0
+            late = loop.time() > due + period
+            for sh in self.shells:
+                sh._step_s.append(dt)
+                sh._mark_step()
+                if late:
+                    sh.deadline_misses += 1
+
+
 def _rss_mb() -> float:
     try:
         with open(f"/proc/{os.getpid()}/statm") as fh:
@@ -494,8 +595,11 @@ async def _amain(group: Sequence[AgentOptions]) -> int:
                      connect_timeout_ms=int(o.timeout_s * 1000), key=o.key)
     shells: list[AgentShell] = []
     wire = GroupWire(shells, mesh)
-    shells += [AgentShell(opts, loop, wire) for opts in group]
+    composer = Composer(shells) if len(group) > 1 else None
+    shells += [AgentShell(opts, loop, wire, composer) for opts in group]
     wire.shells = {sh.opts.uav: sh for sh in shells}
+    if composer is not None:
+        composer.shells = list(shells)
 
     def on_error(e: BaseException) -> None:  # a handler raised (of which agent is not known)
         for sh in shells:
