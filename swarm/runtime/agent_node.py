@@ -503,25 +503,21 @@ class AgentNode:
 
 
 class GroupCore:
-    """The agents of one composed process stepping as ONE batch (the in-process engine's
-    arithmetic, elementwise per member: each UAV gets the command it would get in a batch
-    of one). Each member keeps its own :class:`AgentNode`: its leaders' seam and fault
-    layer, its windows, its lockstep readiness, its outputs; the group feeds every
-    member's pose, obstacles and neighbours into the shared batch's rows and steps it
-    once (lockstep: when every member is ready; realtime: on one timer)."""
+    """The lockstep agents of one composed process stepping as ONE batch (the in-process
+    engine's arithmetic, elementwise per member: each UAV gets the command it would get
+    in a batch of one). Each member keeps its own :class:`AgentNode`: its leaders' seam
+    and fault layer, its windows, its lockstep readiness, its outputs; the group feeds
+    every member's pose, obstacles and neighbours into the shared batch's rows and steps
+    it once, when every member is ready (realtime agents keep their own batches and
+    timers: :class:`swarm.runtime.agent_proc.Composer`)."""
 
     def __init__(self, nodes: list[AgentNode]) -> None:
         nodes = sorted(nodes, key=lambda nd: nd.index)
         n0 = nodes[0]
-        if any(nd.engine is not n0.engine for nd in nodes):
-            raise SwarmError("a group's agents fly one engine")
-        realtime = not n0.lockstep
-        period = 1.0 / n0.s.control.rate_hz
+        if not all(nd.lockstep for nd in nodes):
+            raise SwarmError("a group's agents fly lockstep")
         self.nodes = nodes
-        self.lockstep = n0.lockstep
-        self.batch = AgentBatch.for_scenario(
-            n0.s, n0.f, [nd.index for nd in nodes], track_staleness=realtime,
-            dt_s=period if realtime and abs(period - n0.s.dt_s) > 1e-12 else None)
+        self.batch = AgentBatch.for_scenario(n0.s, n0.f, [nd.index for nd in nodes])
         for r, nd in enumerate(nodes):
             nd.batch, nd.row, nd.shared = self.batch, r, True
         self._flown: Links | None = None
@@ -590,17 +586,6 @@ class GroupCore:
         for nd in self.nodes:
             nd.next_seq += 1
         return outs
-
-    def step_realtime(self, now: float, *, wall_ns: int = 0) -> list[Outputs] | None:
-        """One control period of every member on the newest data (None before every
-        member has a pose)."""
-        poses = [nd.pose for nd in self.nodes]
-        if any(p is None for p in poses):
-            return None
-        self._fly()
-        for nd in self.nodes:
-            nd._feed(now)
-        return self._step(poses, now, wall_ns)  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------ config from the world

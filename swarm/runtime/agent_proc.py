@@ -339,13 +339,9 @@ class AgentShell:
             mesh.token(keys.alive_uav(opts.uav))  # readiness: everything above is declared
             log.info("uav %d up (run %s, %s, leaders %s)", opts.uav, opts.run, node.engine,
                      list(node.leaders) or "-")
-            # composed agents step as one batch on one timer (Composer); one agent alone
-            # keeps its own
-            grouped = self.composer is not None and self.composer.core is not None
-            rt = None if node.lockstep or grouped else loop.create_task(self._realtime_loop())
-            if grouped and not node.lockstep:
-                assert self.composer is not None
-                self.composer.start_realtime(loop)
+            # lockstep: composed agents step as one batch (Composer); realtime: each
+            # keeps its own timer (see Composer)
+            rt = None if node.lockstep else loop.create_task(self._realtime_loop())
             watch = loop.create_task(self._watch_parent())
             await self.finished.wait()
             for t in (rt, watch):
@@ -489,12 +485,17 @@ class GroupWire:
 
 
 class Composer:
-    """Several agents of one process stepping as one batch (:class:`GroupCore`): formed
-    when the last of them has its node (before its token: no tick comes before), then
-    lockstep steps every member at once when the last one is ready, and realtime steps
-    them all on one timer. Each agent still publishes its own state and command (or its
-    entries of the batched wire) and keeps its own report; a member's step time and
-    deadline misses are the group's."""
+    """Several lockstep agents of one process stepping as one batch (:class:`GroupCore`):
+    formed when the last of them has its node (before its token: no tick comes before),
+    it steps every member at once when the last one is ready for the tick. Each agent
+    still publishes its own state and command (or its entries of the batched wire) and
+    keeps its own report; a member's step time is the group's.
+
+    Realtime agents keep their own timers: one timer stepping a process's agents was
+    measured worse, back to back and as one batch alike (51 UAVs in 3 processes, A/B in
+    one session: 61 to 66 % of deadlines met against 82 to 96 %, and more CPU per UAV):
+    the group's step and its K publications hold the loop for a whole slice of the
+    period, and one late group step is a missed deadline for all K."""
 
     def __init__(self, shells: Sequence[AgentShell]) -> None:
         self.shells = list(shells)
@@ -502,12 +503,11 @@ class Composer:
         self._joined: dict[int, AgentNode] = {}
         self._ready: set[int] = set()
         self._by_uav: dict[int, AgentShell] = {}
-        self._rt: asyncio.Task[None] | None = None
 
     def join(self, sh: AgentShell, node: AgentNode) -> None:
         self._joined[node.uav] = node
         self._by_uav[node.uav] = sh
-        if len(self._joined) == len(self.shells) and len(self.shells) > 1:
+        if node.lockstep and len(self._joined) == len(self.shells) and len(self.shells) > 1:
             self.core = GroupCore(list(self._joined.values()))
             log.info("%d agents step as one batch", len(self.shells))
 
@@ -536,46 +536,6 @@ class Composer:
             sh = self._by_uav[nd.uav]
             sh._step_s.append(dt)
             sh._mark_step()
-
-    def start_realtime(self, loop: asyncio.AbstractEventLoop) -> None:
-        if self._rt is None and all(sh.node is not None for sh in self.shells):
-            self._rt = loop.create_task(self._realtime_loop(loop))
-
-    async def _realtime_loop(self, loop: asyncio.AbstractEventLoop) -> None:
-        core = self.core
-        assert core is not None
-        first = self.shells[0]
-        assert first.node is not None
-        period = 1.0 / first.node.s.control.rate_hz
-        t0 = loop.time()
-        j = 0
-        while self._live():
-            j += 1
-            due = t0 + j * period
-            await asyncio.sleep(max(0.0, due - loop.time()))
-            woke = loop.time()
-            if woke >= due + period:  # overslept whole periods: each one missed its deadline
-                skipped = int((woke - due) / period)
-                for sh in self.shells:
-                    sh.deadline_misses += skipped
-                j += skipped
-                due = t0 + j * period
-            live = self._live()
-            if len(live) != len(core.nodes):
-                break
-            c0 = time.perf_counter()
-            outs = core.step_realtime(live[0]._sim_now())
-            if outs is None:
-                continue
-            for nd, out in zip(core.nodes, outs, strict=True):
-                self._by_uav[nd.uav]._publish(out)
-            dt = time.perf_counter() - c0
-            late = loop.time() > due + period
-            for sh in self.shells:
-                sh._step_s.append(dt)
-                sh._mark_step()
-                if late:
-                    sh.deadline_misses += 1
 
 
 def _rss_mb() -> float:
