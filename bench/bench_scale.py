@@ -135,6 +135,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer and shorter runs")
     ap.add_argument("--plot-only", action="store_true", help="redraw the figure from bench/results/scale.json")
+    ap.add_argument("--cases", default=None, metavar="N:K:S,...",
+                    help="only these runs (N UAVs, K per process, S simulated s), replacing those rows "
+                         "of bench/results/scale.json")
     a = ap.parse_args()
     if a.plot_only:
         saved = json.loads(RESULTS.read_text())
@@ -145,13 +148,20 @@ def main() -> int:
              (301, 75, 2), (1001, 250, 1)]
     if a.quick:
         cases = [(7, 1, 5), (7, 7, 5), (51, 17, 2)]
+    keep: list[dict[str, Any]] = []
+    if a.cases:
+        cases = [tuple(int(float(x)) for x in c.split(":")) for c in a.cases.split(",")]  # type: ignore[misc]
+        if RESULTS.exists():
+            redo = {(n, k) for n, k, _ in cases}
+            keep = [r for r in json.loads(RESULTS.read_text())["rows"] if (r["n"], r["k"]) not in redo]
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as d:
         for n, k, dur in cases:
             print(f"N={n} K={k} ...", flush=True)
             rows.append(one(Path(d), n, k, dur))
             print(rows[-1], flush=True)
-    inproc = {n: inproc_rtf(n, dur) for n, dur in sorted({(n, d) for n, _, d in cases})}
+    rows = sorted(keep + rows, key=lambda r: (r["k"] > 1, r["n"]))
+    inproc = {n: inproc_rtf(n, dur) for n, dur in sorted({(r["n"], r.get("duration_s", 1)) for r in rows})}
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "rows": rows,
                                    "inproc": inproc}, indent=1) + "\n")
