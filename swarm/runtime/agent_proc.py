@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from swarm.core.errors import DecodeError, RuntimeFailure, SwarmError
-from swarm.core.messages import AgentReport, CommandBatch, CommandReport, RunConfig
+from swarm.core.messages import AgentReport, CommandBatch, CommandReport, RunConfig, StateMsg
 from swarm.runtime.agent_node import AgentNode, GroupCore, Outputs, node_from_config
 from swarm.runtime.lifecycle import die_with_parent, parent_alive, until_signal
 from swarm.wire import codec
@@ -67,6 +67,8 @@ class AgentShell:
         self._pub_state: Any = None
         self._pub_report: Any = None
         self._pose_rx = 0.0  # loop time at which the newest pose arrived
+        self.peers: dict[int, AgentShell] = {}  # the agents of this process, by UAV id
+        self.local_followers: list[AgentShell] = []  # agents of this process listening to this UAV
         self._step_s: list[float] = []
         self.deadline_misses = 0
         self._first_step: tuple[float, float] | None = None  # (perf_counter, process CPU)
@@ -188,11 +190,23 @@ class AgentShell:
                 self._step_lockstep()
 
     def _listen(self, node: AgentNode, lid: int) -> None:
-        """Subscribe to leader ``lid``'s states (lockstep: every one, in order)."""
+        """Subscribe to leader ``lid``'s states (lockstep: every one, in order); a leader
+        flown by this same process hands them over directly (:meth:`_publish`), not
+        through the router and back."""
+        peer = self.peers.get(lid)
+        if peer is not None and peer is not self:
+            peer.local_followers.append(self)
+            log.debug("listening to uav %d (same process)", lid)
+            return
         assert self.mesh is not None
         self.mesh.subscribe_timed(self.keys.state(lid), self._on_state, rank=self._state_rank(node, lid),
                                   every=node.lockstep)
         log.debug("listening to uav %d", lid)
+
+    def _on_local_state(self, state: StateMsg, payload: bytes) -> None:
+        """A state published by a leader of this process: what the router would bring."""
+        ns = time.time_ns()
+        self.on_message("state", state, ns, ns, payload)
 
     @staticmethod
     def _state_rank(node: AgentNode, lid: int) -> Any:
@@ -216,7 +230,10 @@ class AgentShell:
     def _publish(self, out: Outputs) -> None:
         """State first (followers wait for it), stamped with the wall clock at publish."""
         state = dataclasses.replace(out.state, wall_ns=time.time_ns())
-        self._pub_state.put(codec.encode(state))
+        payload = codec.encode(state)
+        self._pub_state.put(payload)
+        for f in self.local_followers:  # after this handler: as a sample from the router would
+            self.loop.call_soon(f._on_local_state, state, payload)
         if self._pub_cmd is not None:
             self._pub_cmd.put(codec.encode(out.cmd))
         else:
@@ -558,6 +575,8 @@ async def _amain(group: Sequence[AgentOptions]) -> int:
     composer = Composer(shells) if len(group) > 1 else None
     shells += [AgentShell(opts, loop, wire, composer) for opts in group]
     wire.shells = {sh.opts.uav: sh for sh in shells}
+    for sh in shells:
+        sh.peers = wire.shells
     if composer is not None:
         composer.shells = list(shells)
 
