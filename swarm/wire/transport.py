@@ -558,8 +558,17 @@ def get_blocking(session: zenoh.Session, selector: str, timeout_s: float) -> lis
 
 
 def endpoints(values: Iterable[str]) -> list[str]:
-    """Comma- or repeat-separated endpoint arguments, checked."""
+    """Comma- or repeat-separated endpoint arguments, checked; a plain ``udp/`` endpoint
+    gets a warning (bench/KERNEL_FAULTS.md): zenoh closes a UDP session on any local send
+    error (a drop by this host's firewall fails ``send()`` with EPERM) and the router
+    refuses the reconnect until the old session's lease ends, so a lossy host firewall
+    delivers almost nothing; ``tcp/``, ``tls/`` or ``udp/...?rel=1`` (QUIC) do not."""
     out = []
     for v in values:
         out.extend(check_endpoint(e.strip()) for e in v.split(",") if e.strip())
+    for ep in out:
+        if ep.startswith("udp/") and "rel=1" not in ep:
+            log.warning("endpoint %s: zenoh's UDP transport drops the whole session on a local send error "
+                        "(a firewall drop at this host) and reconnects only after the lease; prefer tcp/, tls/ "
+                        "or %s?rel=1 (bench/KERNEL_FAULTS.md)", ep, ep.split("?", 1)[0])
     return out
