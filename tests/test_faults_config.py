@@ -258,3 +258,34 @@ def test_non_negative_keys(key: str, v: float) -> None:
 @given(key=st.sampled_from(LINK_KEYS), v=st.sampled_from([math.nan, math.inf, -math.inf]))
 def test_non_finite_rejected_everywhere(key: str, v: float) -> None:
     rejects({key: v}, f"faults.{key}")
+
+
+# ------------------------------------------------------------------ presets (bench/KERNEL_FAULTS.md)
+def test_every_preset_parses_and_is_a_fault() -> None:
+    from swarm.core.faults_config import PRESETS
+
+    assert {"tcp-loss-5", "udp-loss-5", "tcp-loss-5-2links"} <= set(PRESETS)
+    for name, values in PRESETS.items():
+        fc = parse_faults({"preset": name}, "t.toml")
+        assert fc.enabled, name
+        for k, v in values.items():
+            assert getattr(fc.link, k) == v, (name, k)
+
+
+def test_a_preset_under_its_own_keys_and_on_a_link() -> None:
+    """Keys given beside a preset win over it; a link override may name one too."""
+    fc = parse_faults({"preset": "tcp-loss-5", "loss": 0.06, "link": [{"to": [3], "preset": "udp-loss-20"}]},
+                      "t.toml")
+    assert fc.link.loss == 0.06 and fc.link.loss_model == "gilbert-elliott" and fc.link.mean_burst == 5.2
+    three = fc.link_params(1, 3, 0, 1)
+    assert three.loss == 0.207 and three.delay_ms == 0.44 and three.loss_model == "bernoulli"
+    assert three.reorder == 0.0  # a preset names every key it fits, so it does not mix with the table's
+
+
+@pytest.mark.parametrize(("table", "key"), [({"preset": "tcp-loss-7"}, "faults.preset"),
+                                            ({"preset": 5}, "faults.preset"),
+                                            ({"link": [{"preset": "x"}]}, "faults.link[0].preset")])
+def test_unknown_preset_names_its_key_and_the_choices(table: dict, key: str) -> None:
+    with pytest.raises(ConfigError) as e:
+        parse_faults(table, "t.toml")
+    assert e.value.key == key and "tcp-loss-5" in e.value.message

@@ -12,6 +12,7 @@ fault", so an empty table is a fault-free run.
 Layout (``[faults]`` holds the defaults of every directed link)::
 
     [faults]
+    preset = "tcp-loss-5"       # optional: named link settings (PRESETS), keys below win
     delay_ms = 100.0            # per-link keys: see LinkParams
     loss = 0.1
     compensation = false        # global only
@@ -349,14 +350,53 @@ def _array(src: str, key: str, v: Any) -> list[Any]:
     return v
 
 
+_TCP = {"delay_ms": 0.58, "jitter_ms": 0.15, "jitter": "normal"}
+_UDP = {"delay_ms": 0.44, "jitter_ms": 0.09, "jitter": "normal", "loss_model": "bernoulli", "reorder": 0.0}
+# Named link settings fitted to kernel packet loss (nftables, on the wire between network
+# namespaces, 50 Hz, 100-byte messages: bench/KERNEL_FAULTS.md §5, bench/kernel_faults.py
+# --part fit). "udp-loss-p": zenoh over UDP, plain message loss (1 - (1 - p)^links);
+# "tcp-loss-p": zenoh over TCP, whose head-of-line stalls a follower sees as lost states in
+# bursts plus one-period reorders (they match the measured age-of-information p99 and
+# mean, not its shape; the 20 % ones leave out the session losses). "-2links": the loss
+# on both ends' links. Keys given beside ``preset`` override the preset's.
+PRESETS: dict[str, dict[str, Any]] = {
+    "udp-loss-1": {**_UDP, "loss": 0.018},
+    "udp-loss-5": {**_UDP, "loss": 0.042},
+    "udp-loss-20": {**_UDP, "loss": 0.207},
+    "udp-loss-5-2links": {**_UDP, "loss": 0.103},
+    "udp-loss-20-2links": {**_UDP, "loss": 0.338},
+    "tcp-loss-1": {**_TCP, "loss": 0.019, "loss_model": "gilbert-elliott", "mean_burst": 16.0,
+                   "reorder": 0.003, "reorder_ms": 12.0},
+    "tcp-loss-5": {**_TCP, "loss": 0.052, "loss_model": "gilbert-elliott", "mean_burst": 5.2,
+                   "reorder": 0.082, "reorder_ms": 20.0},
+    "tcp-loss-20": {**_TCP, "loss": 0.45, "loss_model": "gilbert-elliott", "mean_burst": 8.9,
+                    "reorder": 0.105, "reorder_ms": 20.0},
+    "tcp-loss-5-2links": {**_TCP, "loss": 0.1325, "loss_model": "gilbert-elliott", "mean_burst": 5.9,
+                          "reorder": 0.0967, "reorder_ms": 20.2},
+    "tcp-loss-20-2links": {**_TCP, "loss": 0.81, "loss_model": "gilbert-elliott", "mean_burst": 28.6,
+                           "reorder": 0.055, "reorder_ms": 20.0},
+}
+
+
+def _with_preset(src: str, key: str, t: dict[str, Any]) -> dict[str, Any]:
+    """``t`` with its ``preset`` (a name of :data:`PRESETS`) expanded under its own keys."""
+    if "preset" not in t:
+        return t
+    name = t["preset"]
+    if not isinstance(name, str) or name not in PRESETS:
+        raise ConfigError(src, f"{key}.preset", f"unknown preset {name!r:.60} (one of: {', '.join(PRESETS)})")
+    return {**PRESETS[name], **{k: v for k, v in t.items() if k != "preset"}}
+
+
 def parse_faults(table: dict[str, Any], source: str) -> FaultsConfig:
     """Decode the contents of a ``[faults]`` table (the dict under the ``faults`` key).
 
     ``source`` names the file for error messages. Raises :class:`ConfigError`.
     """
     src = source
-    t = _table(src, "faults", table, (*LINK_KEYS, "compensation", "compensation_max_s",
+    t = _table(src, "faults", table, (*LINK_KEYS, "preset", "compensation", "compensation_max_s",
                                       "stale_after_s", "link", "partition", "process"))
+    t = _with_preset(src, "faults", t)
     base = {k: _link_value(src, f"faults.{k}", k, t[k]) for k in LINK_KEYS if k in t}
     link = LinkParams(**base)
     _check_gilbert_elliott(src, "faults", link)
@@ -374,7 +414,7 @@ def parse_faults(table: dict[str, Any], source: str) -> FaultsConfig:
     links = []
     for i, e in enumerate(_array(src, "faults.link", t.get("link", []))):
         key = f"faults.link[{i}]"
-        e = _table(src, key, e, (*_SELECT_KEYS, *LINK_KEYS))
+        e = _with_preset(src, key, _table(src, key, e, (*_SELECT_KEYS, *LINK_KEYS, "preset")))
         vals = {k: _link_value(src, f"{key}.{k}", k, e[k]) for k in LINK_KEYS if k in e}
         o = LinkOverride(_selector(src, key, e), vals, key)
         _check_gilbert_elliott(src, key, dataclasses.replace(link, **vals))
