@@ -578,19 +578,26 @@ def measure(net: Net, logdir: Path, spec: dict[str, Any]) -> dict[str, Any]:
             out["outcome"] = "router-failed"
             return out
         cover = json.dumps(spec.get("client_over", {}))
-        attempts = []
-        for k in range(spec.get("open_attempts", 3)):  # a failed open is retried, and counted
-            sub = worker(f"sub{k}" if k else "sub", net.host(2), d, "sub", "--connect", connect,
-                         "--over", cover, env=env)
-            kids.append(sub)
-            w, doc = sub.expect("ready", spec.get("open_timeout_s", 40))
-            attempts.append({"status": w, **doc})
-            if w == "ready":
-                break
-            sub.stop()
-        out["sub_open"] = attempts[-1]
-        out["sub_open_attempts"] = attempts
-        if w != "ready":
+        def open_client(role: str, host: str, args: list[str], timeout_s: float) -> Any:
+            """Start the ``role`` client until it opens (a failed open is retried, and
+            counted in ``<role>_open_attempts``); None if it never did."""
+            attempts = []
+            w, proc = "", None
+            for k in range(spec.get("open_attempts", 3)):
+                proc = worker(f"{role}{k}" if k else role, host, d, role, *args, env=env)
+                kids.append(proc)
+                w, doc = proc.expect("ready", timeout_s)
+                attempts.append({"status": w, **doc})
+                if w == "ready":
+                    break
+                proc.stop()
+            out[f"{role}_open"] = attempts[-1]
+            out[f"{role}_open_attempts"] = attempts
+            return proc if w == "ready" else None
+
+        sub = open_client("sub", net.host(2), ["--connect", connect, "--over", cover],
+                          spec.get("open_timeout_s", 40))
+        if sub is None:
             out["outcome"] = "sub-open-failed"
             return out
         pargs = ["--connect", connect, "--over", cover, "--n", str(n), "--rate", str(rate),
@@ -599,18 +606,8 @@ def measure(net: Net, logdir: Path, spec: dict[str, Any]) -> dict[str, Any]:
             pargs.append("--express")
         if spec.get("reliability"):
             pargs += ["--reliability", spec["reliability"]]
-        attempts = []
-        for k in range(spec.get("open_attempts", 3)):  # a failed open is retried, and counted
-            pub = worker(f"pub{k}" if k else "pub", net.host(1), d, "pub", *pargs, env=env)
-            kids.append(pub)
-            w, doc = pub.expect("ready", spec.get("open_timeout_s", 40) + 15)
-            attempts.append({"status": w, **doc})
-            if w == "ready":
-                break
-            pub.stop()
-        out["pub_open"] = attempts[-1]
-        out["pub_open_attempts"] = attempts
-        if w != "ready":
+        pub = open_client("pub", net.host(1), pargs, spec.get("open_timeout_s", 40) + 15)
+        if pub is None:
             out["outcome"] = "pub-open-failed"
             return out
         if spec["phase"] == "after":
