@@ -188,36 +188,56 @@ class ObstacleSet:
     def _shapes(self) -> _Shapes:
         return _Shapes(self)
 
+    # each shape's clearance is computed once, in ``_<shape>_parts``; its gradient builds
+    # on the same intermediate arrays (so the two agree bit for bit)
+    @staticmethod
+    def _circle_parts(p: Array, g: _Shapes) -> tuple[Array, Array]:
+        """Offsets (N, Mc, 2) from the centres and their lengths (N, Mc)."""
+        d = p[:, None, :] - g.c_center[None, :, :]
+        return d, np.hypot(d[..., 0], d[..., 1])
+
     @staticmethod
     def _circle_clearance(p: Array, g: _Shapes) -> Array:
-        d = p[:, None, :] - g.c_center[None, :, :]
-        return np.hypot(d[..., 0], d[..., 1]) - g.c_radius
+        return ObstacleSet._circle_parts(p, g)[1] - g.c_radius
+
+    @staticmethod
+    def _rect_parts(p: Array, g: _Shapes) -> tuple[Array, Array, Array, Array, Array]:
+        """Box-frame coordinates (lx, ly) = (c dx + s dy, -s dx + c dy) (N, Mr, 2), x and y in
+        one call; their excess over the half sizes; its positive part and that part's
+        length (the distance outside); the clearance."""
+        d = p[:, None, :] - g.r_center[None, :, :]
+        loc = d[..., 0:1] * g.r_ax + d[..., 1:2] * g.r_ay
+        lxy = np.abs(loc) - g.r_half
+        out_xy = np.maximum(lxy, _ZERO)
+        outside = np.hypot(out_xy[..., 0], out_xy[..., 1])
+        return loc, lxy, out_xy, outside, outside + np.minimum(np.maximum(lxy[..., 0], lxy[..., 1]), _ZERO)
 
     @staticmethod
     def _rect_clearance(p: Array, g: _Shapes) -> Array:
-        # box-frame coordinates (lx, ly) = (c dx + s dy, -s dx + c dy), x and y in one call
-        d = p[:, None, :] - g.r_center[None, :, :]
-        lxy = np.abs(d[..., 0:1] * g.r_ax + d[..., 1:2] * g.r_ay) - g.r_half  # (N, Mr, 2)
-        out_xy = np.maximum(lxy, _ZERO)
-        outside = np.hypot(out_xy[..., 0], out_xy[..., 1])
-        return outside + np.minimum(np.maximum(lxy[..., 0], lxy[..., 1]), _ZERO)
+        return ObstacleSet._rect_parts(p, g)[4]
+
+    @staticmethod
+    def _poly_parts(p: Array, g: _Shapes) -> tuple[Array, Array, Array, Array, Array, Array]:
+        """Beyond the paper: offsets (dx, dy) (N, Mp, V) from each edge's start, the vector
+        (rx, ry) from the edge's nearest point, its length, and whether the point is left of
+        every edge of the counter-clockwise polygon (inside)."""
+        dx = p[:, 0, None, None] - g.p_x0
+        dy = p[:, 1, None, None] - g.p_y0
+        t = np.minimum(np.maximum((dx * g.p_ex + dy * g.p_ey) * g.p_inv, _ZERO), 1.0)
+        rx, ry = dx - t * g.p_ex, dy - t * g.p_ey
+        inside = ((g.p_ex * dy - g.p_ey * dx) >= _ZERO).all(axis=2)
+        return dx, dy, rx, ry, np.hypot(rx, ry), inside
 
     @staticmethod
     def _poly_clearance(p: Array, g: _Shapes) -> Array:
-        # beyond the paper: the distance to the nearest edge (a segment), negative when the
-        # point is left of every edge of the counter-clockwise polygon (inside)
-        dx = p[:, 0, None, None] - g.p_x0  # (N, Mp, V)
-        dy = p[:, 1, None, None] - g.p_y0
-        t = np.minimum(np.maximum((dx * g.p_ex + dy * g.p_ey) * g.p_inv, _ZERO), 1.0)
-        dist = np.hypot(dx - t * g.p_ex, dy - t * g.p_ey).min(axis=2)
-        inside = ((g.p_ex * dy - g.p_ey * dx) >= _ZERO).all(axis=2)
+        # the distance to the nearest edge (a segment), negative inside
+        *_, dist_e, inside = ObstacleSet._poly_parts(p, g)
+        dist = dist_e.min(axis=2)
         return np.where(inside, -dist, dist)
-
 
     @staticmethod
     def _circle_gradient(p: Array, g: _Shapes) -> tuple[Array, Array]:
-        d = p[:, None, :] - g.c_center[None, :, :]
-        r = np.hypot(d[..., 0], d[..., 1])
+        d, r = ObstacleSet._circle_parts(p, g)
         at = r == _ZERO  # the centre: any direction is the gradient; +x
         grad = d / np.where(at, _ONE, r)[..., None]
         if at.any():
@@ -226,17 +246,11 @@ class ObstacleSet:
 
     @staticmethod
     def _rect_gradient(p: Array, g: _Shapes) -> tuple[Array, Array]:
-        d = p[:, None, :] - g.r_center[None, :, :]
-        loc = d[..., 0:1] * g.r_ax + d[..., 1:2] * g.r_ay  # box-frame (lx, ly), (N, Mr, 2)
-        lxy = np.abs(loc) - g.r_half
-        out_xy = np.maximum(lxy, _ZERO)
-        lx, ly = lxy[..., 0], lxy[..., 1]
-        outside = np.hypot(out_xy[..., 0], out_xy[..., 1])
-        cl = outside + np.minimum(np.maximum(lx, ly), _ZERO)
+        loc, lxy, out_xy, outside, cl = ObstacleSet._rect_parts(p, g)
         # outside: the unit vector from the nearest boundary point; inside: the normal of
         # the nearest side (x if tied); its sign is the side's
         is_out = outside > _ZERO
-        x_side = lx >= ly
+        x_side = lxy[..., 0] >= lxy[..., 1]
         gl = np.where(is_out[..., None], out_xy / np.where(is_out, outside, _ONE)[..., None],
                       np.stack([x_side, ~x_side], -1))
         gl = np.copysign(gl, loc)
@@ -246,14 +260,9 @@ class ObstacleSet:
 
     @staticmethod
     def _poly_gradient(p: Array, g: _Shapes) -> tuple[Array, Array]:
-        dx = p[:, 0, None, None] - g.p_x0  # (N, Mp, V)
-        dy = p[:, 1, None, None] - g.p_y0
-        t = np.minimum(np.maximum((dx * g.p_ex + dy * g.p_ey) * g.p_inv, _ZERO), 1.0)
-        rx, ry = dx - t * g.p_ex, dy - t * g.p_ey  # from the edge's nearest point to p
-        dist_e = np.hypot(rx, ry)
+        dx, _, rx, ry, dist_e, inside = ObstacleSet._poly_parts(p, g)
         k = dist_e.argmin(axis=2)[..., None]  # the nearest edge
         dist = np.take_along_axis(dist_e, k, 2)[..., 0]
-        inside = ((g.p_ex * dy - g.p_ey * dx) >= _ZERO).all(axis=2)
         sign = np.where(inside, -_ONE, _ONE)
         on = dist == _ZERO  # on the boundary: the nearest edge's outward normal
         inv = sign / np.where(on, _ONE, dist)
