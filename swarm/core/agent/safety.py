@@ -100,6 +100,25 @@ class Neighbors:
         return Neighbors(np.zeros(0, dtype=int), np.zeros((0, 2)), np.zeros((0, 2)))
 
 
+def _world_velocity(trig: Array, u: Array) -> Array:
+    """World-frame velocity (k, 2) of body-frame commands ``u`` (k, 3) at headings with
+    cos and sin ``trig`` (k, 2): R(psi) (vx, vy) (Eq 11)."""
+    c, s = trig[:, 0], trig[:, 1]
+    vw = np.empty((trig.shape[0], 2))
+    vw[:, 0] = c * u[:, 0] - s * u[:, 1]
+    vw[:, 1] = s * u[:, 0] + c * u[:, 1]
+    return vw
+
+
+def _pair_constraints(dp: Array, v: Array, d2: float, g2: float) -> tuple[Array, Array]:
+    """The pair barriers a . v_i >= b of offsets ``dp`` = p_i - p_j (k, 2) from neighbours
+    moving at ``v`` (k, 2): a = 2 dp, b = a . v_j - g2 h with h = |dp|^2 - d2 (d2 = d_min^2,
+    g2 = gamma / 2: the half of the decay budget each UAV of a pair keeps)."""
+    h = dp[:, 0] * dp[:, 0] + dp[:, 1] * dp[:, 1] - d2
+    a = 2.0 * dp
+    return a, a[:, 0] * v[:, 0] + a[:, 1] * v[:, 1] - g2 * h
+
+
 class SafetyFilter:
     """The filter of a batch of n members (:meth:`apply` once per tick)."""
 
@@ -171,13 +190,10 @@ class SafetyFilter:
             rows_b: list[Array] = []
             n_pairs = 0
             if cut is not None and cut[i + 1] > cut[i]:
-                # pairs: a . v_i >= a . v_j - gamma h / 2, a = 2 (p_i - p_j)
                 lo, hi = cut[i], cut[i + 1]
-                dp = p[i] - nb.p[lo:hi]
-                h = dp[:, 0] * dp[:, 0] + dp[:, 1] * dp[:, 1] - d2
-                pa = 2.0 * dp
+                pa, pb = _pair_constraints(p[i] - nb.p[lo:hi], nb.v[lo:hi], d2, g2)
                 rows_a.append(pa)
-                rows_b.append(pa[:, 0] * nb.v[lo:hi, 0] + pa[:, 1] * nb.v[lo:hi, 1] - g2 * h)
+                rows_b.append(pb)
                 n_pairs = hi - lo
             o = ob_rows.get(i)
             if o is not None:
@@ -207,10 +223,8 @@ class SafetyFilter:
         vo = obs.velocity
         margin = P.gamma_obstacle * (cl - P.d_safe_m)
         ob = g[..., 0] * vo[:, 0] + g[..., 1] * vo[:, 1] - margin
-        c, s = trig[r, 0], trig[r, 1]
-        vwx = c * u[r, 0] - s * u[r, 1]
-        vwy = s * u[r, 0] + c * u[r, 1]
-        viol = g[..., 0] * vwx[:, None] + g[..., 1] * vwy[:, None] < ob
+        vw = _world_velocity(trig[r], u[r])
+        viol = g[..., 0] * vw[:, 0, None] + g[..., 1] * vw[:, 1, None] < ob
         keep = margin < self._box_speed + np.hypot(vo[:, 0], vo[:, 1]) * (1.0 + SCREEN_REL) + SCREEN_ABS
         if sensed is not None:
             keep &= sensed[r]
@@ -226,16 +240,10 @@ class SafetyFilter:
         obstacle screen leaves for the exact test (sorted), on arrays."""
         P = self.params
         n = self.n
-        c, s = trig[:, 0], trig[:, 1]
-        vw = np.empty((n, 2))  # world velocity of the law's command: R(psi) (vx, vy)
-        vw[:, 0] = c * u[:, 0] - s * u[:, 1]
-        vw[:, 1] = s * u[:, 0] + c * u[:, 1]
+        vw = _world_velocity(trig, u)
         need: set[int] = set()
         if nb.row.size:
-            dp = p[nb.row] - nb.p
-            h = dp[:, 0] * dp[:, 0] + dp[:, 1] * dp[:, 1] - P.d_min_m * P.d_min_m
-            a = 2.0 * dp
-            b = a[:, 0] * nb.v[:, 0] + a[:, 1] * nb.v[:, 1] - 0.5 * P.gamma * h
+            a, b = _pair_constraints(p[nb.row] - nb.p, nb.v, P.d_min_m * P.d_min_m, 0.5 * P.gamma)
             vi = vw[nb.row]
             hit = nb.row[a[:, 0] * vi[:, 0] + a[:, 1] * vi[:, 1] < b]
             if hit.size:
