@@ -47,12 +47,14 @@ class AgentOptions:
 class AgentShell:
     """Zenoh around an :class:`AgentNode`: subscribe, decode, feed, step, publish."""
 
-    def __init__(self, opts: AgentOptions, loop: asyncio.AbstractEventLoop,
-                 group: GroupWire | None = None, composer: Composer | None = None) -> None:
+    def __init__(self, opts: AgentOptions, loop: asyncio.AbstractEventLoop) -> None:
         self.opts = opts
         self.loop = loop
-        self.group = group  # the process's batched wire, if the run uses it
-        self.composer = composer  # the process's agents stepping as one batch (several agents)
+        # what the process's agents share (:func:`_amain`): the batched wire, if the run uses
+        # it; the lockstep group stepping as one batch (several agents); the agents by UAV id
+        self.group: GroupWire | None = None
+        self.composer: Composer | None = None
+        self.peers: dict[int, AgentShell] = {}
         self.keys = Keys(opts.run)
         self.node: AgentNode | None = None
         self.mesh: Mesh | None = None
@@ -67,12 +69,16 @@ class AgentShell:
         self._pub_state: Any = None
         self._pub_report: Any = None
         self._pose_rx = 0.0  # loop time at which the newest pose arrived
-        self.peers: dict[int, AgentShell] = {}  # the agents of this process, by UAV id
         self.local_followers: list[AgentShell] = []  # agents of this process listening to this UAV
         self._step_s: list[float] = []
         self.deadline_misses = 0
         self._first_step: tuple[float, float] | None = None  # (perf_counter, process CPU)
         self._last_step: tuple[float, float] | None = None
+
+    @property
+    def live(self) -> bool:
+        """It flies (its node exists) and has not finished."""
+        return self.node is not None and not self.finished.is_set()
 
     # ---- handlers (event loop thread)
     def _reject(self, e: DecodeError) -> None:
@@ -332,14 +338,14 @@ class AgentShell:
             if batched:  # poses and commands through the process's batches
                 if self.group is None:
                     raise RuntimeFailure("the run uses the batched wire, which this process cannot join")
-                self.group.attach(cfg, node.lockstep)
+                self.group.attach(cfg, node)
             # lockstep: nothing may be lost; realtime: the newest command and state win
             self._pub_cmd = None if batched else mesh.publisher(keys.cmd(opts.uav), reliable=node.lockstep)
             self._pub_state = mesh.publisher(keys.state(opts.uav), reliable=node.lockstep)
             self._pub_report = mesh.publisher(keys.report(opts.uav), reliable=True)
             self.node = node
             if self.composer is not None:  # the last agent of the process makes the group
-                self.composer.join(self, node)
+                self.composer.join(node)
             # lockstep: every message, in order; realtime: the newest per key
             every = node.lockstep
             if not batched:
@@ -431,8 +437,8 @@ class GroupWire:
     its own timer): once every agent has a new command since the last batch, or one
     control period after the first of them, whichever is first."""
 
-    def __init__(self, shells: Sequence[AgentShell], mesh: Mesh) -> None:
-        self.shells = {sh.opts.uav: sh for sh in shells}
+    def __init__(self, shells: dict[int, AgentShell], mesh: Mesh) -> None:
+        self.shells = shells
         self.mesh = mesh
         self.gid: str | None = None
         self.group: tuple[int, ...] = ()
@@ -443,7 +449,7 @@ class GroupWire:
         self._fresh: set[int] = set()
         self._timer: asyncio.TimerHandle | None = None
 
-    def attach(self, cfg: RunConfig, lockstep: bool) -> None:
+    def attach(self, cfg: RunConfig, node: AgentNode) -> None:
         """Join the run's batched wire (once per process; every agent's token comes after)."""
         if self.gid is not None:
             return
@@ -452,9 +458,9 @@ class GroupWire:
         if group is None:
             raise RuntimeFailure(f"the run uses the batched wire with groups {[list(g) for g in cfg.groups]}: "
                                  f"none is this process's UAVs {sorted(mine)}")
+        lockstep = node.lockstep
         self.group, self.gid, self.lockstep = tuple(group), codec.group_key(group), lockstep
-        rate = cfg.scenario.get("control", {}).get("rate_hz") if isinstance(cfg.scenario, dict) else None
-        self.period_s = 1.0 / float(rate) if isinstance(rate, int | float) and rate > 0 else self.period_s
+        self.period_s = 1.0 / node.s.control.rate_hz
         keys = self.mesh.keys
         self._pub = self.mesh.publisher(keys.group(self.gid, "cmds"), reliable=lockstep)
         self.mesh.subscribe(keys.group(self.gid, "poses"), self.on_data, every=lockstep)
@@ -476,7 +482,7 @@ class GroupWire:
             self.shells[pose.uav].on_message("pose", pose, rx_ns, loop_ns)
 
     def _live(self) -> list[int]:
-        return [u for u in self.group if (sh := self.shells[u]).node is not None and not sh.finished.is_set()]
+        return [u for u in self.group if self.shells[u].live]
 
     def put_cmd(self, sh: AgentShell, cmd: CommandReport) -> None:
         self._latest[cmd.uav] = cmd
@@ -514,43 +520,36 @@ class Composer:
     the group's step and its K publications hold the loop for a whole slice of the
     period, and one late group step is a missed deadline for all K."""
 
-    def __init__(self, shells: Sequence[AgentShell]) -> None:
-        self.shells = list(shells)
+    def __init__(self, shells: dict[int, AgentShell]) -> None:
+        self.shells = shells
         self.core: GroupCore | None = None
-        self._joined: dict[int, AgentNode] = {}
         self._ready: set[int] = set()
-        self._by_uav: dict[int, AgentShell] = {}
 
-    def join(self, sh: AgentShell, node: AgentNode) -> None:
-        self._joined[node.uav] = node
-        self._by_uav[node.uav] = sh
-        if node.lockstep and len(self._joined) == len(self.shells) and len(self.shells) > 1:
-            self.core = GroupCore(list(self._joined.values()))
+    def join(self, node: AgentNode) -> None:
+        """An agent has its node; the last of them forms the group (lockstep)."""
+        if node.lockstep and len(self.shells) > 1 and all(sh.node is not None for sh in self.shells.values()):
+            self.core = GroupCore([sh.node for sh in self.shells.values() if sh.node is not None])
             log.info("%d agents step as one batch", len(self.shells))
 
-    def _live(self) -> list[AgentShell]:
-        return [sh for sh in self.shells if sh.node is not None and not sh.finished.is_set()]
-
     def note(self, node: AgentNode) -> None:
-        """Lockstep: ``node`` got a message; once every live member is ready, step them."""
+        """Lockstep: ``node`` got a message; once every member is ready (and still flies),
+        step them."""
         core = self.core
         assert core is not None
         if node.uav in self._ready or not node.lockstep_ready():
             return
         self._ready.add(node.uav)
-        live = self._live()
-        if len(self._ready) < len(live) or any(sh.opts.uav not in self._ready for sh in live):
-            return
-        if len(live) != len(core.nodes):  # a member left (the run is ending): no group step
+        live = sum(sh.live for sh in self.shells.values())
+        if live != len(core.nodes) or len(self._ready) < len(core.nodes):  # a member left: the run ends
             return
         self._ready.clear()
         t0 = time.perf_counter()
         outs = core.step_lockstep()
         for nd, out in zip(core.nodes, outs, strict=True):
-            self._by_uav[nd.uav]._publish(out)
+            self.shells[nd.uav]._publish(out)
         dt = time.perf_counter() - t0
         for nd in core.nodes:
-            sh = self._by_uav[nd.uav]
+            sh = self.shells[nd.uav]
             sh._step_s.append(dt)
             sh._mark_step()
 
@@ -570,15 +569,12 @@ async def _amain(group: Sequence[AgentOptions]) -> int:
     o = group[0]
     mesh = Mesh.open(Keys(o.run), loop, connect=o.connect, lease_ms=o.lease_ms,
                      connect_timeout_ms=int(o.timeout_s * 1000), key=o.key)
-    shells: list[AgentShell] = []
-    wire = GroupWire(shells, mesh)
-    composer = Composer(shells) if len(group) > 1 else None
-    shells += [AgentShell(opts, loop, wire, composer) for opts in group]
-    wire.shells = {sh.opts.uav: sh for sh in shells}
+    shells = [AgentShell(opts, loop) for opts in group]
+    by_uav = {sh.opts.uav: sh for sh in shells}
+    wire = GroupWire(by_uav, mesh)
+    composer = Composer(by_uav) if len(shells) > 1 else None
     for sh in shells:
-        sh.peers = wire.shells
-    if composer is not None:
-        composer.shells = list(shells)
+        sh.group, sh.composer, sh.peers = wire, composer, by_uav
 
     def on_error(e: BaseException) -> None:  # a handler raised (of which agent is not known)
         for sh in shells:
