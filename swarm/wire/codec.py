@@ -223,27 +223,14 @@ def _entries(entry_kind: str) -> Check:
         items = _list(kind, name, v)
         if len(items) > MAX_GROUP:
             raise DecodeError(kind, name, f"more than {MAX_GROUP} entries")
-        cls, spec = _SPECS[entry_kind]
+        cls = _SPECS[entry_kind][0]
         allowed = _NAMES[entry_kind] - {"v", "kind"}
         out = []
         for j, e in enumerate(items):
             f = f"{name}[{j}]"
             if type(e) is not dict:
                 raise DecodeError(kind, f, f"must be a map, got {type(e).__name__}")
-            for k in e:
-                if k not in allowed:
-                    raise DecodeError(kind, f"{f}.{k!s:.40}", "unknown field")
-            values = {}
-            for fname, fcheck in spec:
-                if fname not in e:
-                    raise DecodeError(kind, f"{f}.{fname}", "missing")
-                values[fname] = fcheck(kind, f"{f}.{fname}", e[fname])
-            if entry_kind == "neighbors":
-                try:
-                    _check_neighbors(values)
-                except DecodeError as err:
-                    raise DecodeError(kind, f"{f}.{err.field}", str(err).split(": ", 2)[-1]) from None
-            out.append(cls(**values))
+            out.append(cls(**_fields(kind, entry_kind, e, allowed, f"{f}.")))
         return tuple(out)
     return check
 
@@ -396,38 +383,45 @@ def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | 
     if kind not in _SPECS:
         raise DecodeError(kind, "kind", "unknown message kind")
     obj = unpack(kind, payload)
-    cls, spec = _SPECS[kind]
-    names = _NAMES[kind]
-    if len(obj) != len(names):
-        for k in obj:
-            if k not in names:
-                raise DecodeError(kind, str(k), "unknown field")
-    values = {}
-    for name, check in spec:
-        if name not in obj:
-            raise DecodeError(kind, name, "missing")
-        values[name] = check(kind, name, obj[name])
-    if kind == "neighbors":
-        _check_neighbors(values)
+    values = _fields(kind, kind, obj, _NAMES[kind])
     if kind in BATCH_KINDS:
         _check_batch(kind, values, group)
     if sender is not None and values.get("uav", sender) != sender:
         raise DecodeError(kind, "uav",
                           f"sender id {values['uav']} does not match the key's id {sender}")
-    return cls(**values)
+    return _SPECS[kind][0](**values)
 
 
-def _check_neighbors(m: dict[str, Any]) -> None:
+def _fields(kind: str, entry_kind: str, obj: dict[str, Any], allowed: frozenset[str],
+            prefix: str = "") -> dict[str, Any]:
+    """The checked fields of ``obj``, a map of ``entry_kind``'s fields (a message, or an entry
+    of a batch of ``kind`` whose field names start with ``prefix``): exactly those of
+    ``allowed``, each by its check."""
+    if len(obj) != len(allowed):
+        for k in obj:
+            if k not in allowed:
+                raise DecodeError(kind, f"{prefix}{k!s:.40}" if prefix else str(k), "unknown field")
+    values = {}
+    for name, check in _SPECS[entry_kind][1]:
+        if name not in obj:
+            raise DecodeError(kind, prefix + name, "missing")
+        values[name] = check(kind, prefix + name, obj[name])
+    if entry_kind == "neighbors":
+        _check_neighbors(values, kind, prefix)
+    return values
+
+
+def _check_neighbors(m: dict[str, Any], kind: str = "neighbors", prefix: str = "") -> None:
     """ids strictly increasing (formation order, no repeat), not the receiver itself, and
     two coordinates of position and of velocity per id."""
     ids = m["ids"]
     if any(b <= a for a, b in zip(ids, ids[1:], strict=False)):
-        raise DecodeError("neighbors", "ids", "must be strictly increasing")
+        raise DecodeError(kind, prefix + "ids", "must be strictly increasing")
     if m["uav"] in ids:
-        raise DecodeError("neighbors", "ids", "lists the receiver itself")
+        raise DecodeError(kind, prefix + "ids", "lists the receiver itself")
     for name in ("pos", "vel"):
         if len(m[name]) != 2 * len(ids):
-            raise DecodeError("neighbors", name, f"must hold 2 numbers per id ({2 * len(ids)}), "
+            raise DecodeError(kind, prefix + name, f"must hold 2 numbers per id ({2 * len(ids)}), "
                               f"got {len(m[name])}")
 
 
@@ -554,7 +548,8 @@ def group_key(ids: tuple[int, ...] | list[int]) -> str:
     return "_".join(out)
 
 
-def _canonical_id(s: str) -> int | None:
+def canonical_id(s: str) -> int | None:
+    """A UAV id as keys write it (decimal, no leading zero, below 10 digits), or None."""
     ok = s.isdecimal() and s.isascii() and (s == "0" or s[0] != "0") and len(s) < 10
     return int(s) if ok else None
 
@@ -568,7 +563,7 @@ def group_of_key(key: str) -> tuple[int, ...] | None:
     out: list[int] = []
     for seg in parts[3].split("_"):
         a, sep, b = seg.partition("-")
-        lo, hi = _canonical_id(a), _canonical_id(b) if sep else None
+        lo, hi = canonical_id(a), canonical_id(b) if sep else None
         if lo is None or (sep and (hi is None or hi <= lo)):
             return None
         out += range(lo, (hi if hi is not None else lo) + 1)

@@ -227,13 +227,11 @@ class Keys:
             return "unknown", None
         rest = parts[2:]
         if len(rest) == 3 and rest[0] == "uav" and rest[2] in UAV_KINDS:
-            s = rest[1]
-            if s.isdecimal() and s.isascii() and (s == "0" or s[0] != "0") and len(s) < 10:
-                return rest[2], int(s)
-            return rest[2], -1  # a UAV key with a malformed id: its sender cannot match
+            uid = codec.canonical_id(rest[1])
+            return rest[2], -1 if uid is None else uid  # a malformed id: its sender cannot match
         if rest == ["world", "tick"]:
             return "tick", None
-        if len(rest) == 3 and rest[0] == "group" and rest[2] in ("poses", "cmds"):
+        if len(rest) == 3 and rest[0] == "group" and rest[2] in codec.BATCH_KINDS:
             return rest[2], None  # the batched wire: the group is in rest[1] (codec.group_of_key)
         return "unknown", None
 
