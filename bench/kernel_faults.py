@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import json
 import os
 import platform
@@ -63,6 +62,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 PY = sys.executable
+from swarm.runtime.lifecycle import set_pdeathsig  # noqa: E402 - children: SIGTERM when this goes
+
 RESULTS = ROOT / "bench" / "results" / "kernel_faults.json"
 SUBNET = "10.79.0"  # deploy/netns.sh's default is 10.77.0: never the same
 SWARM_SUBNET = "10.79.1"
@@ -71,7 +72,6 @@ KEY = "kf/data"
 ALIVE = "kf/alive/pub"
 PAYLOAD_BYTES = 100
 HDR = struct.Struct("<IQ")  # sequence number, send time (ns, CLOCK_REALTIME)
-PR_SET_PDEATHSIG = 1
 
 
 # ====================================================================== workers
@@ -213,10 +213,6 @@ def role_pub(a: argparse.Namespace) -> int:
 CHILDREN: list[Child] = []
 
 
-def _pdeathsig() -> None:  # in the child before exec: SIGTERM when the orchestrator dies
-    ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
 def sh(*cmd: str, check: bool = True, input: str | None = None, timeout: float = 30.0
        ) -> subprocess.CompletedProcess[str]:
     return subprocess.run(list(cmd), check=check, input=input, capture_output=True, text=True,
@@ -236,7 +232,7 @@ class Child:
         with open(self.logpath, "wb") as log:
             self.p = subprocess.Popen(["ip", "netns", "exec", ns, *argv], stdin=subprocess.PIPE,
                                       stdout=subprocess.PIPE, stderr=log, env=e,
-                                      preexec_fn=_pdeathsig)
+                                      preexec_fn=set_pdeathsig)
         CHILDREN.append(self)
         self.q: queue.Queue[str | None] = queue.Queue()
         threading.Thread(target=self._read, daemon=True).start()
@@ -1022,7 +1018,7 @@ def run_netns_swarm(tag: str, loss: float, scratch: Path, duration_s: float,
     log = open(scratch / f"netns-{tag}.log", "wb")  # noqa: SIM115 - closed in finally
     t0 = time.monotonic()
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, cwd=str(ROOT),
-                         preexec_fn=_pdeathsig, env=dict(os.environ, SWARM_PYTHON=PY))
+                         preexec_fn=set_pdeathsig, env=dict(os.environ, SWARM_PYTHON=PY))
     applied_at = None
     res: dict[str, Any] = {"tag": tag, "kernel_loss_pct": loss, "cmd": " ".join(cmd),
                            "loadavg_before": os.getloadavg()}
@@ -1098,7 +1094,7 @@ def run_inproc(tag: str, scratch: Path, duration_s: float, sets: dict[str, Any],
             cmd += ["--set", f"{k}={json.dumps(v) if isinstance(v, str) else v}"]
     t0 = time.monotonic()
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=str(ROOT),
-                       env=dict(os.environ, PYTHONPATH=str(ROOT)), preexec_fn=_pdeathsig)
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), preexec_fn=set_pdeathsig)
     res: dict[str, Any] = {"tag": tag, "engine": engine, "sets": sets, "rc": p.returncode,
                            "loadavg_after": os.getloadavg(),
                            "wall_s": round(time.monotonic() - t0, 1), "cmd": " ".join(cmd)}

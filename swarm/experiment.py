@@ -54,6 +54,7 @@ from swarm.core.formation import read_toml
 from swarm.output.results import summarize, write_results
 from swarm.output.rundir import probe_dir
 from swarm.run import run
+from swarm.runtime.lifecycle import PARENT_ENV, die_with_parent
 
 
 @dataclass
@@ -172,7 +173,7 @@ def execute(spec: dict[str, Any], scenario: Scenario | None = None) -> dict[str,
     if threading.current_thread() is not threading.main_thread() and spec["engine"] != str(Engine.INPROC):
         row = _run_in_child(spec, s)  # a Dask worker's thread: the runtime needs a main thread
     else:
-        row = summarize(spec, run(s, Engine(spec["engine"]), None, argv=["experiment"]).doc)
+        row = _row(spec, s)
     out = {"spec": spec, "row": row}
     if scenario is not None:
         from swarm.cluster import worker_address
@@ -181,19 +182,18 @@ def execute(spec: dict[str, Any], scenario: Scenario | None = None) -> dict[str,
     return out
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
-    """The child gets SIGTERM when the thread that started it goes (a worker killed)."""
-    import ctypes
-
-    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+def _row(spec: dict[str, Any], s: Scenario) -> dict[str, Any]:
+    """Fly one run of a sweep (nothing written) and summarize it as its results.csv row."""
+    return summarize(spec, run(s, Engine(spec["engine"]), None, argv=["experiment"]).doc)
 
 
 def _run_in_child(spec: dict[str, Any], s: Scenario) -> dict[str, Any]:
     """One run of a multi-process engine in a child process of its own (whose launcher
     starts and stops the run's router, world and agents, on this host): the summary row."""
+    # the child gets SIGTERM when this worker goes (die_with_parent), and stops the run
     r = subprocess.run([sys.executable, "-c", "from swarm.experiment import _child_main; _child_main()"],
-                       input=pickle.dumps((spec, s)), capture_output=True, preexec_fn=_die_with_parent,
-                       check=False)
+                       input=pickle.dumps((spec, s)), capture_output=True, check=False,
+                       env={**os.environ, PARENT_ENV: str(os.getpid())})
     if r.returncode != 0:
         tail = r.stderr.decode(errors="replace").strip().splitlines()
         raise SwarmError(f"the run's process exited with {r.returncode}: {tail[-1] if tail else ''}")
@@ -202,9 +202,10 @@ def _run_in_child(spec: dict[str, Any], s: Scenario) -> dict[str, Any]:
 
 def _child_main() -> None:
     """:func:`_run_in_child`'s child: (spec, scenario) pickled on stdin, the row on stdout."""
+    die_with_parent()
     spec, s = pickle.loads(sys.stdin.buffer.read())
     with contextlib.redirect_stdout(sys.stderr):  # stdout carries the row only
-        row = summarize(spec, run(s, Engine(spec["engine"]), None, argv=["experiment"]).doc)
+        row = _row(spec, s)
     sys.stdout.write(json.dumps(row))
 
 

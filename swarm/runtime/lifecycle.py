@@ -25,6 +25,19 @@ def setup_logging(name: str, level: int = logging.INFO) -> None:
     logging.basicConfig(level=level, stream=sys.stderr, format=fmt, datefmt="%H:%M:%S", force=True)
 
 
+def set_pdeathsig() -> None:
+    """Get SIGTERM when the parent (the thread that started this process) goes: Linux
+    ``PR_SET_PDEATHSIG``; also usable as a ``preexec_fn`` for a child that is not ours."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):  # pragma: no cover - exotic libc
+        log.warning("prctl(PR_SET_PDEATHSIG) unavailable")
+
+
 def die_with_parent() -> None:
     """If started by the launcher (``SWARM_PARENT_PID`` set), get SIGTERM when it dies
     (Linux ``PR_SET_PDEATHSIG``), and exit now if it is already gone: no orphans even
@@ -32,13 +45,7 @@ def die_with_parent() -> None:
     want = os.environ.get(PARENT_ENV)
     if not want:
         return
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            PR_SET_PDEATHSIG = 1
-            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-        except (OSError, AttributeError):  # pragma: no cover - exotic libc
-            log.warning("prctl(PR_SET_PDEATHSIG) unavailable")
+    set_pdeathsig()
     if str(os.getppid()) != want:
         log.error("parent %s is gone; exiting", want)
         os._exit(1)
