@@ -13,6 +13,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import psutil
 import pytest
@@ -41,14 +42,26 @@ def experiment(tmp_path: Path, engine: str = "inproc", duration: float = 8.0) ->
     return p
 
 
+def sweep_cmd(exp: Path, out: Path, *opts: str) -> list[str]:
+    return swarm_cmd("experiment", str(exp), "--out", str(out), "--no-figures", "--no-progress", *opts)
+
+
 def sweep(exp: Path, out: Path, *opts: str, timeout_s: float = 240) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(swarm_cmd("experiment", str(exp), "--out", str(out), "--no-figures",
-                                    "--no-progress", *opts),
-                          env=child_env(), capture_output=True, text=True, timeout=timeout_s)
+    return subprocess.run(sweep_cmd(exp, out, *opts), env=child_env(), capture_output=True, text=True,
+                          timeout=timeout_s)
+
+
+def start_sweep(exp: Path, out: Path, *opts: str, **popen: Any) -> subprocess.Popen[str]:
+    return subprocess.Popen(sweep_cmd(exp, out, *opts), env=child_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **popen)
 
 
 def stored(out: Path) -> list[dict]:  # type: ignore[type-arg]
     return [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*.json"))]
+
+
+def n_stored(out: Path) -> int:
+    return len(list((out / "runs").glob("*.json")))
 
 
 @pytest.fixture(scope="module")
@@ -105,20 +118,16 @@ def test_worker_killed_mid_sweep_loses_no_run(tmp_path: Path, no_orphans: None) 
     slow = experiment(tmp_path, duration=150.0)  # about 1 s a run: one is in flight at the kill
     ref = sweep(slow, tmp_path / "pool", "--jobs", "2")
     assert ref.returncode == 0, ref.stderr
-    proc = subprocess.Popen(swarm_cmd("experiment", str(slow), "--out", str(out), "--no-figures",
-                                      "--no-progress", "--cluster", "local:2"),
-                            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start_sweep(slow, out, "--cluster", "local:2")
     try:
-        wait_for(lambda: len(_workers_of(proc)) == 2 and len(list((out / "runs").glob("*.json"))) >= 1,
+        wait_for(lambda: len(_workers_of(proc)) == 2 and n_stored(out) >= 1,
                  60, "two workers and a first finished run")
         victim = _workers_of(proc)[0]
-        at_kill = len(list((out / "runs").glob("*.json")))
+        at_kill = n_stored(out)
         victim.kill()
         _, err = proc.communicate(timeout=240)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        stop(proc)
     assert proc.returncode == 0, err
     assert not victim.is_running() or victim.status() == psutil.STATUS_ZOMBIE
     assert (out / "results.csv").read_bytes() == (tmp_path / "pool" / "results.csv").read_bytes()
@@ -134,19 +143,14 @@ def test_ctrl_c_keeps_every_finished_run_and_a_rerun_completes(tmp_path: Path, p
                                                                no_orphans: None) -> None:
     out = tmp_path / "out"
     exp = experiment(tmp_path)
-    proc = subprocess.Popen(swarm_cmd("experiment", str(exp), "--out", str(out), "--no-figures",
-                                      "--no-progress", "--cluster", "local:2"),
-                            env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = start_sweep(exp, out, "--cluster", "local:2", start_new_session=True)
     try:
-        wait_for(lambda: len(list((out / "runs").glob("*.json"))) >= 2, 60, "two finished runs")
+        wait_for(lambda: n_stored(out) >= 2, 60, "two finished runs")
         group = [proc.pid] + [k.pid for k in psutil.Process(proc.pid).children(recursive=True)]
         os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends: the whole group
         _, err = proc.communicate(timeout=60)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        stop(proc)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "finished run(s) kept" in err, err
     assert len(err.strip().splitlines()) <= 3, err  # the sweep's header and one line

@@ -264,31 +264,6 @@ def test_netns_insecure_and_tls(prefix: str, tmp_path: Path, mode: str) -> None:
     assert swarm_processes(run, str(out)) == []
 
 
-def _build_hosts(prefix: str, subnet: str, n: int) -> list[str]:
-    """``n`` hosts as deploy/netns.sh builds them: namespaces ``<prefix>-h<i>`` with eth0 =
-    ``<subnet>.<i+1>/24`` on one bridge in ``<prefix>-sw``, nothing else reachable."""
-    def ip(*a: str) -> None:
-        subprocess.run(["ip", *a], check=True, capture_output=True)
-
-    sw = f"{prefix}-sw"
-    ip("netns", "add", sw)
-    ip("-n", sw, "link", "set", "lo", "up")
-    ip("-n", sw, "link", "add", "br0", "type", "bridge")
-    ip("-n", sw, "link", "set", "br0", "up")
-    hosts = []
-    for i in range(n):
-        ns = f"{prefix}-h{i}"
-        ip("netns", "add", ns)
-        ip("-n", ns, "link", "set", "lo", "up")
-        ip("-n", ns, "link", "add", "eth0", "type", "veth", "peer", "name", f"p{i}", "netns", sw)
-        ip("-n", sw, "link", "set", f"p{i}", "master", "br0")
-        ip("-n", sw, "link", "set", f"p{i}", "up")
-        ip("-n", ns, "addr", "add", f"{subnet}.{i + 1}/24", "dev", "eth0")
-        ip("-n", ns, "link", "set", "eth0", "up")
-        hosts.append(ns)
-    return hosts
-
-
 DASK_SWEEP = """
 name = "netns-dask"
 scenarios = ["v-straight"]
@@ -314,9 +289,14 @@ def test_dask_cluster_across_namespaces(prefix: str, tmp_path: Path) -> None:
                          env=child_env(), capture_output=True, text=True, timeout=120)
     assert ref.returncode == 0, ref.stderr
     dask = str(Path(sys.executable).parent / "dask")
+    sys.path.insert(0, str(ROOT))
+    from bench.kernel_faults import Net  # namespaces as deploy/netns.sh builds them
+
+    net = Net(prefix, subnet, 4)
     procs: list[subprocess.Popen[bytes]] = []
     try:
-        h = _build_hosts(prefix, subnet, 4)
+        net.build()
+        h = [net.host(i) for i in range(4)]
         addr = f"tcp://{subnet}.1:8786"
         procs.append(subprocess.Popen(["ip", "netns", "exec", h[0], dask, "scheduler", "--host", f"{subnet}.1",
                                        "--port", "8786", "--no-dashboard"], env=child_env(),
@@ -338,4 +318,4 @@ def test_dask_cluster_across_namespaces(prefix: str, tmp_path: Path) -> None:
     finally:
         for p in reversed(procs):
             stop(p, 20.0)
-        subprocess.run([str(SCRIPT), "--prefix", prefix, "--clean"], capture_output=True)
+        net.teardown()
