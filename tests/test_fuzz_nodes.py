@@ -39,14 +39,20 @@ velocity = st.lists(st.floats(-700.0, 700.0), min_size=2, max_size=2)  # <= 1000
 
 def slow_path(points: list[tuple[float, float, float]]) -> list[list[float]]:
     """Sorted points made a path the codec accepts: each segment no faster than 900 m/s
-    (its direction kept), so anywhere in space and time but at most the codec's speed."""
+    (its direction kept), so anywhere in space and time but at most the codec's speed. A
+    segment shorter in time than 1e-290 s stays where it is: at subnormal durations the
+    rounding of 900 m/s x dt alone can exceed the codec's 1000 m/s (hypothesis found
+    4.95e-321 m in 4.94e-324 s)."""
     pts = sorted(points)
     out = [list(pts[0])]
     for t, x, y in pts[1:]:
         t0, x0, y0 = out[-1]
         dx, dy = x - x0, y - y0
         d = math.hypot(dx, dy)
-        k = min(1.0, 900.0 * (t - t0) / d) if d > 0 else 1.0
+        if t - t0 < 1e-290:
+            k = 0.0
+        else:
+            k = min(1.0, 900.0 * (t - t0) / d) if d > 0 else 1.0
         out.append([t, min(MAX_ABS, max(-MAX_ABS, x0 + k * dx)), min(MAX_ABS, max(-MAX_ABS, y0 + k * dy))])
     return out
 
