@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 from conftest import child_env, swarm_cmd
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from timeseries_util import assert_same_timeseries
 
@@ -152,6 +152,7 @@ def grid(lo: float, hi: float, step: float) -> st.SearchStrategy[float]:
 
 
 @settings(max_examples=300, deadline=None)
+@example((-2.0, 4.25), [(-0.05, -0.1, -0.3)])  # flat along the box edge: Clarabel alone was 1.3e-4 off
 @given(st.tuples(grid(-6, 10, 0.25), grid(-6, 6, 0.25)),
        st.lists(st.tuples(grid(-1, 1, 0.05), grid(-1, 1, 0.05), grid(-8, 8, 0.1)), min_size=1, max_size=4))
 def test_qp_is_the_optimum_closed_form_or_clarabel(u: tuple[float, float],
@@ -171,7 +172,7 @@ def test_qp_is_the_optimum_closed_form_or_clarabel(u: tuple[float, float],
         assert st_ == FALLBACK
         return
     assert st_ == FILTERED
-    np.testing.assert_allclose(x, ref, atol=1e-4)  # an interior-point solver's accuracy
+    np.testing.assert_allclose(x, ref, atol=1e-7)  # Clarabel's answer polished on its binding lines
     one = f._one_constraint(un, A, b)
     if one is not None:  # the closed form is exact (the reference's candidates: to rounding)
         np.testing.assert_allclose(one, ref, atol=1e-7)

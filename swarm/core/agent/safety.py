@@ -51,6 +51,7 @@ NOMINAL, FILTERED, FALLBACK = 0, 1, 2  # what the filter did to a member's comma
 SLACK_WEIGHT = 1e3  # weight of the constraints' squared violation in the fallback QP
 DEADLOCK_SLACK = 1e-6  # a pair constraint within this (relative) of its bound binds
 ONE_CONSTRAINT_TOL = 1e-9  # the closed form's point meets the other constraints within this (relative)
+POLISH_NEAR = 1e-3  # an interior-point answer within this (relative) of a constraint's line: it may bind
 DEADLOCK_MPS = 0.1  # the filter took more than this speed away: turn right (see _solve)
 SCALAR_ROWS = 96  # up to this many members, pairs and (member, obstacle) rows, the screen runs in Python floats
 # margins of the obstacle screen (relative, and m/s), far above the rounding of its terms
@@ -372,6 +373,44 @@ class SafetyFilter:
                 return float(x[0]), float(x[1])
         return None
 
+    def _polish(self, u_nom: Array, A: Array, b: Array, x_ip: list[float]) -> np.ndarray:
+        """The exact optimum from an interior-point answer ``x_ip``: the optimum of a QP in
+        two variables is the projection of ``u_nom`` onto one binding line or the crossing
+        of two, so the candidates formed from the lines ``x_ip`` nearly meets (within
+        :data:`POLISH_NEAR`, relative) are enumerated and the closest feasible one is kept.
+        It is the optimum whenever its binding lines are among those (every feasible
+        candidate is at least as far from ``u_nom``). Where the objective is flat along a
+        binding line (its optimum at a corner of the box), Clarabel's default tolerances
+        leave it off by 1e-4; this makes it exact to rounding. ``x_ip`` clipped to the box
+        if no candidate is feasible."""
+        lo, hi = self.lo, self.hi
+        rows = [(float(a0), float(a1), float(bj)) for (a0, a1), bj in zip(A.tolist(), b.tolist())]
+        rows += [(1.0, 0.0, float(lo[0])), (0.0, 1.0, float(lo[1])),
+                 (-1.0, 0.0, -float(hi[0])), (0.0, -1.0, -float(hi[1]))]
+        x0, x1 = float(x_ip[0]), float(x_ip[1])
+        near = [(a0, a1, bj) for a0, a1, bj in rows
+                if a0 * x0 + a1 * x1 - bj <= POLISH_NEAR * (1.0 + abs(bj)) * (1.0 + math.hypot(a0, a1))]
+        u0, u1 = float(u_nom[0]), float(u_nom[1])
+        cands = []
+        for j, (a0, a1, bj) in enumerate(near):
+            aa = a0 * a0 + a1 * a1
+            if aa > 0.0:
+                t = (bj - a0 * u0 - a1 * u1) / aa
+                cands.append((u0 + t * a0, u1 + t * a1))
+            for c0, c1, bk in near[j + 1:]:
+                det = a0 * c1 - a1 * c0
+                if abs(det) > 1e-12 * (1.0 + aa) * (1.0 + c0 * c0 + c1 * c1):
+                    cands.append(((bj * c1 - a1 * bk) / det, (a0 * bk - bj * c0) / det))
+        best, best_d = None, math.inf
+        for c in cands:
+            if not all(math.isfinite(v) for v in c):
+                continue
+            if all(a0 * c[0] + a1 * c[1] - bj >= -ONE_CONSTRAINT_TOL * (1.0 + abs(bj)) for a0, a1, bj in rows):
+                d = (c[0] - u0) ** 2 + (c[1] - u1) ** 2
+                if d < best_d:
+                    best, best_d = c, d
+        return np.clip(np.array(best if best is not None else (x0, x1)), lo, hi)
+
     def _qp(self, u_nom: Array, A: Array, b: Array, count: bool = True
             ) -> tuple[tuple[float, float], int]:
         if count:
@@ -385,7 +424,7 @@ class SafetyFilter:
         r = clarabel.DefaultSolver(self._p2, -u_nom, self._constraints(A), h,
                                    [clarabel.NonnegativeConeT(m + 4)], self._settings).solve()
         if r.status == clarabel.SolverStatus.Solved:
-            x = np.clip(np.array(r.x), self.lo, self.hi)
+            x = self._polish(u_nom, A, b, r.x)
             return (float(x[0]), float(x[1])), FILTERED
         # fallback: variables (x, sigma >= 0), A x + sigma >= b, weight SLACK_WEIGHT on sigma
         if count:
