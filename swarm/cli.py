@@ -15,7 +15,7 @@ import numpy as np
 from swarm import __version__, experiment
 from swarm.core.config import builtin_scenarios, load_scenario
 from swarm.core.enums import ENGINES, Engine
-from swarm.core.errors import ConfigError, Interrupted, SwarmError
+from swarm.core.errors import ConfigError, Interrupted, SwarmError, clear_interrupted, raise_interrupted
 from swarm.core.formation import builtin_formations, check_formation, load_formation, virtual_leader_graph
 from swarm.core.geometry import check_bearing_graph
 from swarm.monitor import cli as monitor_cli
@@ -231,16 +231,12 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
-def _on_sigterm(signum: int, frame: Any) -> None:
-    raise Interrupted(signum)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     # SIGTERM unwinds like Ctrl-C (staging directories are removed) and exits 143; the
     # multi-process launcher installs its own handler while it runs
-    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    old = signal.signal(signal.SIGTERM, raise_interrupted)
     try:
         return int(args.func(args) or 0)
     except ConfigError as e:
@@ -258,6 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         return 128 + e.signum
     finally:
         signal.signal(signal.SIGTERM, old)
+        clear_interrupted()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -255,6 +255,26 @@ def test_sigterm_of_an_inprocess_run_exits_143_and_writes_nothing(tmp_path: Path
     assert not out.exists() and not list(tmp_path.glob(".*partial*"))
 
 
+def test_a_swallowed_sigterm_still_stops_an_inprocess_run() -> None:
+    """A SIGTERM whose raise lands where Python swallows exceptions (a __del__, a GC
+    callback) is remembered: the in-process engine's loop raises it again."""
+    from swarm.core.config import load_scenario
+    from swarm.core.errors import Interrupted, check_interrupted, clear_interrupted, raise_interrupted
+    from swarm.engines.inproc import run_inprocess
+
+    try:
+        try:
+            raise_interrupted(int(signal.SIGTERM))
+        except Interrupted:
+            pass  # swallowed, as in a __del__
+        with pytest.raises(Interrupted) as e:
+            run_inprocess(load_scenario("v-straight", ["duration_s=20000.0"]))
+        assert e.value.signum == int(signal.SIGTERM)
+    finally:
+        clear_interrupted()
+    check_interrupted()  # cleared: no raise
+
+
 @pytest.fixture
 def tiny_fs(tmp_path: Path):  # type: ignore[no-untyped-def]
     """A 2 MB tmpfs (needs root and mount(2)): a disk that fills up during a run."""

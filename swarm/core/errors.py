@@ -44,3 +44,26 @@ class Interrupted(BaseException):
     def __init__(self, signum: int) -> None:
         self.signum = int(signum)
         super().__init__(f"stopped by signal {self.signum}")
+
+
+_pending_signal: int | None = None  # the signal raise_interrupted last raised for (see check_interrupted)
+
+
+def raise_interrupted(signum: int, frame: object = None) -> None:
+    """A signal handler: raise :class:`Interrupted`, and remember it, so that a raise that
+    lands where Python swallows exceptions (a ``__del__``, a weakref or GC callback) is
+    raised again by the next :func:`check_interrupted` of a long loop."""
+    global _pending_signal
+    _pending_signal = int(signum)
+    raise Interrupted(signum)
+
+
+def check_interrupted() -> None:
+    """Raise :class:`Interrupted` if :func:`raise_interrupted` ran: long loops call it."""
+    if _pending_signal is not None:
+        raise Interrupted(_pending_signal)
+
+
+def clear_interrupted() -> None:
+    global _pending_signal
+    _pending_signal = None

@@ -16,6 +16,7 @@ from swarm.core.agent import AgentBatch
 from swarm.core.agent.safety import Neighbors
 from swarm.core.config import Scenario
 from swarm.core.enums import Engine
+from swarm.core.errors import check_interrupted
 from swarm.engines.bus import DirectBus, FaultBus
 from world.ledger import RunLedger
 from world.metrics import compute_metrics
@@ -75,8 +76,10 @@ def run_inprocess(s: Scenario, *, record: bool = True,
         stale = out.stale.any(axis=1) if out.stale is not None else None
         ticker.finish(out.cmd, out.mode, out.target, out.a_m, clearance, age=out.age_s, stale=stale,
                       heading_trig=trig, safety=out.safety)
-        if progress is not None and k % PROGRESS_EVERY == 0:
-            progress(k, sim.n_ticks)
+        if k % PROGRESS_EVERY == 0:
+            check_interrupted()  # a SIGTERM whose raise was swallowed stops the run all the same
+            if progress is not None:
+                progress(k, sim.n_ticks)
     if fc is not None:
         ledger.add_link_counters(bus.counters())  # type: ignore[union-attr]
         if bus.rejected:  # corrupted copies that no longer decode

@@ -384,7 +384,7 @@ class SafetyFilter:
         leave it off by 1e-4; this makes it exact to rounding. ``x_ip`` clipped to the box
         if no candidate is feasible."""
         lo, hi = self.lo, self.hi
-        rows = [(float(a0), float(a1), float(bj)) for (a0, a1), bj in zip(A.tolist(), b.tolist())]
+        rows = [(float(a0), float(a1), float(bj)) for (a0, a1), bj in zip(A.tolist(), b.tolist(), strict=True)]
         rows += [(1.0, 0.0, float(lo[0])), (0.0, 1.0, float(lo[1])),
                  (-1.0, 0.0, -float(hi[0])), (0.0, -1.0, -float(hi[1]))]
         x0, x1 = float(x_ip[0]), float(x_ip[1])
