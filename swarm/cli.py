@@ -48,6 +48,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--wire", choices=("per-uav", "batched"), default="per-uav",
                    help="multi-process: per-uav (default) poses and commands on each UAV's keys; batched: "
                         "one message per agent process and tick each way (docs/PROTOCOL.md)")
+    p.add_argument("--routers", type=int, default=1, metavar="N",
+                   help="multi-process: N routers connected to each other; every process fails over "
+                        "to another when its router goes (default 1)")
     p.set_defaults(func=cmd_run)
 
 
@@ -137,7 +140,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     done = run(s, engine, out, argv=argv, figures=not args.no_figures, record=not args.no_record,
                rerun=args.rerun, timeout_s=args.timeout_s, on_start=announce,
-               secure=not args.insecure, agents_per_process=args.agents_per_process, wire=args.wire)
+               secure=not args.insecure, agents_per_process=args.agents_per_process, wire=args.wire,
+               routers=args.routers)
     assert done.out is not None
     if args.quiet:
         print(done.out)

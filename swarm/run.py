@@ -34,7 +34,8 @@ class Outcome:
 def run(s: Scenario, engine: Engine, out: Path | None, *, argv: list[str] | None = None,
         figures: bool = True, record: bool = True, rerun: str | None = None,
         timeout_s: float = 60.0, on_start: Callable[[], None] | None = None,
-        secure: bool = True, agents_per_process: int = 1, wire: str = "per-uav") -> Outcome:
+        secure: bool = True, agents_per_process: int = 1, wire: str = "per-uav",
+        routers: int = 1) -> Outcome:
     """Fly ``s`` in ``engine`` and write its run directory at ``out`` (new or empty; it is
     checked before any work). ``out=None`` writes nothing (a sweep keeps the metrics only).
     ``rerun`` (spawn, serve, save) starts a live monitor beside a multi-process run;
@@ -42,7 +43,9 @@ def run(s: Scenario, engine: Engine, out: Path | None, *, argv: list[str] | None
     (multi-process) protects the run's router with keys made for the run;
     ``agents_per_process`` (multi-process) composes that many UAV agents in each agent
     process; ``wire`` (multi-process) ``batched`` sends each agent process one message per
-    tick each way (docs/PROTOCOL.md, "Batched wire")."""
+    tick each way (docs/PROTOCOL.md, "Batched wire"); ``routers`` (multi-process) starts
+    that many routers connected to each other, every process failing over between them
+    (docs/PROTOCOL.md, "Several routers")."""
     argv = list(argv or [])
     if wire != "per-uav" and not engine.multiprocess:
         raise ConfigError("--wire", wire, "needs --engine lockstep or realtime (the in-process engine has no wire)")
@@ -57,6 +60,9 @@ def run(s: Scenario, engine: Engine, out: Path | None, *, argv: list[str] | None
             raise ConfigError("--agents-per-process", str(agents_per_process),
                               "[[faults.process]] kills and restarts one UAV's process: not with "
                               "composed agents (use 1)")
+    if routers != 1 and not engine.multiprocess:
+        raise ConfigError("--routers", str(routers), "needs --engine lockstep or realtime (the in-process "
+                          "engine has no router)")
     if rerun is not None and not engine.multiprocess:
         raise ConfigError("--rerun", "", "needs --engine lockstep or realtime (the in-process engine "
                           "finishes before a viewer is up; it saves recording.rrd: open it with "
@@ -80,10 +86,10 @@ def run(s: Scenario, engine: Engine, out: Path | None, *, argv: list[str] | None
         with tempfile.TemporaryDirectory() as td:
             doc = run_multiprocess(s, engine=engine, out=Path(td) / "run", argv=argv, figures=False,
                                    record=False, rerun=rerun, timeout_s=timeout_s, secure=secure,
-                                   agents_per_process=agents_per_process, wire=wire)
+                                   agents_per_process=agents_per_process, wire=wire, routers=routers)
         doc.pop("run_dir")
         return Outcome(doc, None)
     doc = run_multiprocess(s, engine=engine, out=Path(out), argv=argv, figures=figures, record=record,
                            rerun=rerun, timeout_s=timeout_s, secure=secure,
-                           agents_per_process=agents_per_process, wire=wire)
+                           agents_per_process=agents_per_process, wire=wire, routers=routers)
     return Outcome(doc, Path(doc.pop("run_dir")))

@@ -54,9 +54,12 @@ def test_key_set_files_are_private_and_each_role_loads(v_keys: Path) -> None:
         k = load_key(v_keys / f"{role}.json5", user=role)
         assert k.user == role and k.ca is not None and k.ca.startswith(b"-----BEGIN CERTIFICATE")
         pw[role] = json.loads((v_keys / f"{role}.json5").read_text())["transport"]["auth"]["usrpwd"]["password"]
+    # the routers' own user (several routers connect to each other with it), in router.json5 only
+    pw["router"] = json.loads((v_keys / "router.json5").read_text())["transport"]["auth"]["usrpwd"]["password"]
     assert len(set(pw.values())) == len(pw)  # one password per role
     lines = (v_keys / "passwords.txt").read_text().splitlines()
     assert sorted(ln.split(":")[0] for ln in lines) == sorted(pw)
+    assert all(pw["router"] not in (v_keys / f"{r}.json5").read_text() for r in roles(ks.ids))
 
 
 def test_every_session_has_zenohs_shared_memory_off(v_keys: Path) -> None:
@@ -80,7 +83,12 @@ def test_keys_refuses_a_directory_holding_a_set(v_keys: Path) -> None:
 def test_acl_default_deny_and_one_policy_per_role() -> None:
     a = acl([1, 2], run="r")
     assert a["enabled"] and a["default_permission"] == "deny"
-    assert {s["id"] for s in a["subjects"]} == {"world", "launcher", "monitor", "uav-1", "uav-2"}
+    assert {s["id"] for s in a["subjects"]} == {"world", "launcher", "monitor", "uav-1", "uav-2",
+                                                "router", "router-cert"}
+    # another router: by its password (it connected) or by the set's router certificate (it listens)
+    subj = {s["id"]: s for s in a["subjects"]}
+    assert subj["router"]["usernames"] == ["router"]
+    assert subj["router-cert"]["cert_common_names"] == ["bearing-swarm router"]
     rules = {r["id"]: r for r in a["rules"]}
     assert rules["uav-2-put"]["key_exprs"] == ["swarm/r/uav/2/state", "swarm/r/uav/2/cmd", "swarm/r/uav/2/report",
                                               "swarm/r/group/2/cmds"]

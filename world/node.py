@@ -101,7 +101,8 @@ class WorldNode:
     restarted agent's)."""
 
     def __init__(self, s: Scenario, f: Formation, run: str, engine: Engine, *,
-                 timeout_s: float = 60.0, record: bool = True, world_id: str = "") -> None:
+                 timeout_s: float = 60.0, record: bool = True, world_id: str = "",
+                 token_grace_s: float = 0.0) -> None:
         if engine not in (Engine.LOCKSTEP, Engine.REALTIME):
             raise ValueError(f"not a multi-process engine: {engine!r}")
         self.s, self.f, self.run, self.engine = s, f, run, engine
@@ -156,6 +157,13 @@ class WorldNode:
         self.stall_s = s.verdict.stall_s
         self._heard = np.zeros(n)  # shell time of each UAV's newest command (realtime)
         self._tick_sent_at = 0.0  # shell time at which the current lockstep tick was sent
+        # a token that goes is a lost UAV only if it is not back within this (several
+        # routers: a client failing over to another router drops and re-declares its token)
+        self.token_grace_s = float(token_grace_s)
+        self._gone: dict[int, tuple[float, float]] = {}  # uav -> (shell time, t_s) its token went
+        self.outages: list[dict[str, Any]] = []  # tokens that went and came back within the grace
+        self.cmd_gaps = np.zeros(n, dtype=np.int64)  # realtime: commands of a tick never received
+        self.max_cmd_gap_s = np.zeros(n)  # realtime: the longest time without a new command, s
 
     # ------------------------------------------------------------ status
     @property
@@ -219,6 +227,8 @@ class WorldNode:
         i = self.index[msg.uav]
         if not self.ledger.alive[i]:
             return False
+        if not self.lockstep and self._heard[i] != np.inf and self._stage != _STARTING:
+            self.max_cmd_gap_s[i] = max(self.max_cmd_gap_s[i], now - self._heard[i])
         self._heard[i] = now
         if self.lockstep:
             if self._stage != _COMMANDS or msg.seq != self.k or msg.uav not in self.pending:
@@ -227,6 +237,8 @@ class WorldNode:
             self.pending.discard(msg.uav)
             return not self.pending
         if msg.seq >= self.cmd_seq[i]:
+            if self.cmd_seq[i] >= 0 and msg.seq > self.cmd_seq[i] + 1:
+                self.cmd_gaps[i] += msg.seq - self.cmd_seq[i] - 1
             self._store(i, msg)
         return False
 
@@ -244,6 +256,14 @@ class WorldNode:
         if not isinstance(uid, int) or uid not in self.index:
             return False
         if alive:
+            gone = self._gone.pop(uid, None)
+            if gone is not None:  # back within the grace: an outage, not a loss
+                self.outages.append({"uav": uid, "t_s": round(gone[1], 6),
+                                     "token_gap_ms": round(1e3 * (now - gone[0]), 3)})
+                log.warning("uav %d: its token was gone for %.1f ms (a router failover?): not lost",
+                            uid, 1e3 * (now - gone[0]))
+                self._left.pop(uid, None)
+                return False
             if uid in self.restarting:
                 log.info("uav %d: the restarted agent is up", uid)
                 self.restarting[uid] = True
@@ -256,8 +276,13 @@ class WorldNode:
             self.up.add(uid)
             return self._stage == _STARTING and len(self.up) == len(self.ids)
         if uid in self.up and uid not in self.ledger.lost and not self.finished_ticks:
+            if self.token_grace_s > 0.0 and uid not in self._kills:
+                self._gone.setdefault(uid, (now, self.sim.t))  # lost if not back in time (poll)
+                return True
             self._mark_lost(uid, now)
             return True
+        if self.token_grace_s > 0.0 and self.finished_ticks and uid not in self._left:
+            self._gone.setdefault(uid, (now, self.sim.t))
         if self.finished_ticks:  # its report may still be on its way (tokens overtake data)
             self._left.setdefault(uid, now)
         return False
@@ -411,6 +436,13 @@ class WorldNode:
         -inf: at once (a tick ended: the shell yields to its loop, then polls again)."""
         if self._tick_ended and self._stage != _FINISHED:
             return -math.inf
+        t = self._timer()
+        if self._gone and self._stage != _FINISHED:
+            due = min(g[0] for g in self._gone.values()) + self.token_grace_s
+            return due if t is None else min(t, due)
+        return t
+
+    def _timer(self) -> float | None:
         if self._stage == _STARTING:
             return self._start_deadline
         if self._stage == _PUBLISH and not self.lockstep and self._t0 is not None:
@@ -424,6 +456,8 @@ class WorldNode:
         """Advance as far as the inputs allow at ``now``, at most to the end of one tick (so
         that the shell's loop runs between ticks); the actions to perform, in order."""
         self._tick_ended = False
+        if self._gone:
+            self._expire_gone(now)
         while not self._tick_ended and self._step(now):
             pass
         out, self._out = self._out, []
@@ -508,6 +542,18 @@ class WorldNode:
                 self._stage = _FINISHED
             return False
         return False
+
+    def _expire_gone(self, now: float) -> None:
+        """Tokens gone for longer than the grace: their UAVs are lost (as of when the token
+        went); after the last tick, an agent that left."""
+        for uid, (since, _t) in sorted(self._gone.items()):
+            if now - since < self.token_grace_s:
+                continue
+            del self._gone[uid]
+            if self.finished_ticks:
+                self._left.setdefault(uid, since)
+            elif uid not in self.ledger.lost:
+                self._mark_lost(uid, now)
 
     def _faults_lockstep(self, now: float) -> bool:
         """Before tick k is sent: its kills and restarts (as the in-process engine at t_k),
@@ -606,7 +652,7 @@ class WorldNode:
                       stalled=dict(self.stalled), reports=dict(self.reports), late_ticks=self.late_ticks,
                       behind_s=self.max_behind_s, second_world=list(self.second_worlds),
                       rejected=sum(self.ledger.rejected.values())
-                      + sum(r.rejected for r in self.reports.values()))
+                      + sum(r.rejected for r in self.reports.values()), outages=list(self.outages))
         extra: dict[str, Any] = {"verdict": verdict(ev, s.verdict), "lost": led.pop("lost"),
                                  "rejected_messages": led.pop("rejected_messages"),
                                  "runtime": {**runtime, **self.runtime_stats()}}
@@ -643,7 +689,20 @@ class WorldNode:
             "leader_state_latency_us": _pcts(np.asarray(lat)),  # publish -> the follower's event loop
             "leader_state_rx_latency_us": _pcts(np.asarray(rx)),  # publish -> the follower's process
             "agents": agents,
+            **({"outage": self.outage_stats()} if self.outages or self.token_grace_s > 0.0 else {}),
         }
+
+    def outage_stats(self) -> dict[str, Any]:
+        """Several routers (a token grace): the tokens that went and came back (when, and
+        for how long: a process's reconnection as the world saw it), and per UAV the
+        commands of ticks never received and the longest time without one (realtime)."""
+        gaps = {str(u): int(g) for u, g in zip(self.ids, self.cmd_gaps.tolist(), strict=True) if g}
+        return {"token_grace_s": self.token_grace_s, "tokens_back": list(self.outages),
+                "reconnect_ms_max": max((o["token_gap_ms"] for o in self.outages), default=None),
+                "commands_missed": gaps, "commands_missed_total": int(self.cmd_gaps.sum()),
+                "max_command_gap_ms": {str(u): round(1e3 * g, 3)
+                                       for u, g in zip(self.ids, self.max_cmd_gap_s.tolist(), strict=True)}
+                if not self.lockstep else None}
 
     def check(self) -> None:
         """Raise :class:`RuntimeFailure` if the run failed (start-up)."""

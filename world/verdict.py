@@ -35,6 +35,7 @@ class Evidence:
     behind_s: float = 0.0
     rejected: int = 0  # messages the world and the agents rejected
     second_world: list[str] = field(default_factory=list)
+    outages: list[dict[str, Any]] = field(default_factory=list)  # tokens gone and back within the grace
 
 
 def verdict(ev: Evidence, cfg: VerdictConfig) -> dict[str, Any]:
@@ -72,6 +73,10 @@ def verdict(ev: Evidence, cfg: VerdictConfig) -> dict[str, Any]:
             f"{cfg.behind_max_s:g} s)")
     if ev.rejected > cfg.rejected_max:
         add(DEGRADED, f"{ev.rejected} messages rejected as invalid (bound {cfg.rejected_max})")
+    if ev.outages:
+        gaps = [float(o["token_gap_ms"]) for o in ev.outages]
+        add(DEGRADED, f"{len(gaps)} liveliness tokens went and came back (a router failover?), "
+            f"the longest after {max(gaps):.0f} ms; no UAV lost for it")
     if ev.second_world:
         add(FAILED, f"a second world on the run id ({', '.join(ev.second_world)})")
     status = max((lv for lv, _ in reasons), key=_RANK.__getitem__, default=OK)

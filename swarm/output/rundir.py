@@ -253,10 +253,10 @@ def write_run_files(r: RunResult, tmp: Path, argv: list[str], *, figures: bool =
     cfg = r.scenario.to_toml_dict()
     cfg["formation_resolved"] = r.formation.to_toml_dict()
     steps: list[tuple[str, Any]] = [
-        ("metrics.json", lambda p: _write_json(p, metrics_document(r), sort_keys=False)),
+        ("metrics.json", lambda p: write_json(p, metrics_document(r), sort_keys=False)),
         ("timeseries.csv", lambda p: write_timeseries(p, r)),
         ("config.toml", lambda p: p.write_bytes(tomli_w.dumps(cfg).encode())),
-        ("run.json", lambda p: _write_json(p, run)),
+        ("run.json", lambda p: write_json(p, run)),
     ]
     steps += [(getattr(w, "filename", "recording"), lambda p, w=w: w(tmp, r)) for w in writers or []]
     if figures:
@@ -275,7 +275,7 @@ def write_run_files(r: RunResult, tmp: Path, argv: list[str], *, figures: bool =
             raise
 
 
-def _write_json(path: Path, doc: Any, *, sort_keys: bool = False) -> None:
+def write_json(path: Path, doc: Any, *, sort_keys: bool = False) -> None:
     with open(path, "w") as fh:
         json.dump(doc, fh, indent=2, sort_keys=sort_keys)
         fh.write("\n")

@@ -41,6 +41,9 @@ class AgentOptions:
     timeout_s: float = 60.0
     lease_ms: int = DEFAULT_LEASE_MS
     key: Key | None = None  # credentials for a secured router
+    # the world's token gone is the world gone only if not back within this, s (several
+    # routers: a session failing over to another router drops and re-declares its tokens)
+    token_grace_s: float = 0.0
     report_inbox: bool = True  # report the process's inbox drops (one agent of a composed process)
 
 
@@ -65,6 +68,9 @@ class AgentShell:
         self.held_lost = False  # the world's tick lists this UAV as lost
         self.exit_reason = ""
         self.world_id: str | None = None  # the session id of the world whose config it flies
+        self._world_timer: asyncio.TimerHandle | None = None  # leaving, unless the world is back
+        self._world_gone_at = 0.0
+        self.world_outages_ms: list[float] = []  # the world's token gone and back, ms
         self._pub_cmd: Any = None
         self._pub_state: Any = None
         self._pub_report: Any = None
@@ -109,21 +115,49 @@ class AgentShell:
                                 f"joined with world {self.world_id}: leaving")
             self.finished.set()
         elif not alive and zid == self.world_id:
-            self.world_gone = True
-            self.exit_reason = f"the world it joined ({zid}) is gone"
-            self.finished.set()
+            self._after_grace(f"the world it joined ({zid}) is gone")
+        elif alive and zid == self.world_id:
+            self._world_back()
 
     def _on_world_alive(self, key: str, alive: bool) -> None:
         if self.keys.parse_alive(key) != "world":
             return
         if alive:
             self.world_up.set()
+            self.world_left.clear()
+            self._world_back()
             return
         self.world_left.set()
         if self.world_up.is_set() and not (self.node and self.node.done):
-            self.world_gone = True
-            self.exit_reason = "the world's liveliness token is gone"
-            self.finished.set()
+            self._after_grace("the world's liveliness token is gone")
+
+    def _after_grace(self, reason: str) -> None:
+        """The world's token (or identity token) went: the agent leaves, at once with one
+        router, after :attr:`AgentOptions.token_grace_s` if it is not back by then."""
+        grace = self.opts.token_grace_s
+        if grace <= 0.0:
+            self._leave(reason)
+            return
+        if self._world_timer is None:
+            log.warning("%s: leaving unless it is back within %g s", reason, grace)
+            self._world_gone_at = self.loop.time()
+            self._world_timer = self.loop.call_later(grace, self._leave, reason)
+
+    def _world_back(self) -> None:
+        if self._world_timer is not None:
+            self._world_timer.cancel()
+            self._world_timer = None
+            self.world_outages_ms.append(1e3 * (self.loop.time() - self._world_gone_at))
+            log.warning("the world's token is back after %.1f ms (a router failover?)",
+                        self.world_outages_ms[-1])
+
+    def _leave(self, reason: str) -> None:
+        self._world_timer = None
+        if self.node is not None and self.node.done:
+            return
+        self.world_gone = True
+        self.exit_reason = reason
+        self.finished.set()
 
     def _on_faults_query(self, query: Any, _: None) -> None:
         try:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ from swarm.wire.keys import ALL_RUNS, group_ids, group_role, load_key, load_keys
 from swarm.wire.transport import Keys, endpoints
 
 DEFAULT_RUN = "default"
+MAX_TOKEN_GRACE_S = 30.0  # a longer grace would hide a lost UAV for longer than a run tolerates
 
 
 def _connect_arg(p: argparse.ArgumentParser) -> None:
@@ -41,6 +43,9 @@ def _connect_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout-s", type=float, default=60.0, help="start-up timeout, s")
     p.add_argument("--key", type=Path, default=None, metavar="FILE",
                    help="this process's key file (swarm keys) for a router with --secure")
+    p.add_argument("--token-grace-s", type=float, default=0.0, metavar="S",
+                   help="a liveliness token that goes counts only if not back within S "
+                        "(several routers: a failover re-declares tokens; default 0: at once)")
 
 
 def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -57,6 +62,8 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p = sub.add_parser("router", help="a zenoh router (multi-process runs)")
     p.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
                    help="endpoint to listen on (default tcp/127.0.0.1:7447; port 0: any free port)")
+    p.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
+                   help="another router of the mesh to connect to (several routers; repeatable)")
     sec = p.add_mutually_exclusive_group(required=True)
     sec.add_argument("--secure", type=Path, metavar="DIR",
                      help="serve with the credentials, ACL and TLS of this key set (swarm keys)")
@@ -109,7 +116,7 @@ def cmd_router(args: argparse.Namespace) -> int:
         for name in ("router.json5", "passwords.txt", "router-cert.pem", "router-key.pem"):
             if not (secure / name).is_file():
                 raise ConfigError(str(secure / name), "--secure", "missing from the key set")
-    return run_router(listen, secure=secure)
+    return run_router(listen, secure=secure, connect=endpoints(args.connect) if args.connect else ())
 
 
 def resolved_scenario_file(path: Path, scenario: Any, argv: list[str]) -> None:
@@ -154,8 +161,14 @@ def cmd_world(args: argparse.Namespace) -> int:
     opts = WorldOptions(engine=Engine(args.engine), run=args.run, connect=endpoints(args.connect),
                         out=args.out, argv=argv, figures=not args.no_figures,
                         record=not args.no_record, timeout_s=args.timeout_s, key=key,
-                        wire=args.wire, groups=groups)
+                        wire=args.wire, groups=groups, token_grace_s=_grace(args.token_grace_s))
     return run_world(s, opts)
+
+
+def _grace(v: float) -> float:
+    if not (math.isfinite(v) and 0.0 <= v <= MAX_TOKEN_GRACE_S):
+        raise ConfigError("--token-grace-s", str(v), f"must be within [0, {MAX_TOKEN_GRACE_S:g}] s")
+    return float(v)
 
 
 def parse_groups(text: str, ids: Any) -> tuple[tuple[int, ...], ...]:
@@ -182,6 +195,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     setup_logging(f"agent-{ids[0]}" if len(ids) == 1 else group_role(ids))
     key = load_key(args.key, user=group_role(ids)) if args.key is not None else None
     connect = endpoints(args.connect)
+    grace = _grace(args.token_grace_s)
     group = [AgentOptions(uav=u, run=args.run, connect=connect, timeout_s=args.timeout_s, key=key,
-                          report_inbox=j == 0) for j, u in enumerate(ids)]
+                          token_grace_s=grace, report_inbox=j == 0) for j, u in enumerate(ids)]
     return run_agents(group)

@@ -42,18 +42,23 @@ from swarm.core.config import Scenario
 from swarm.core.enums import Engine
 from swarm.core.errors import ConfigError, DecodeError, Interrupted, OutputError, RuntimeFailure
 from swarm.monitor.cli import monitor_argv
-from swarm.output.rundir import check_out_dir, staging
+from swarm.output.rundir import check_out_dir, staging, write_json
 from swarm.runtime.commands import resolved_scenario_file
 from swarm.runtime.lifecycle import PARENT_ENV
 from swarm.runtime.world_proc import EXIT_OUTPUT
 from swarm.wire.codec import decode
 from swarm.wire.keys import ALL_RUNS, group_ids, group_role, load_key, make_keys
-from swarm.wire.transport import Keys, Mesh
+from swarm.wire.transport import DEFAULT_LEASE_MS, Keys, Mesh
 from world.sim import n_ticks
+from world.verdict import worst
 
 log = logging.getLogger(__name__)
 
 STOP_GRACE_S = 5.0  # SIGTERM, then SIGKILL after this
+MAX_ROUTERS = 4  # swarm run --routers: at most this many
+# several routers: a token gone is a lost process only if not back within this, s (the
+# agents' own lease: a frozen process is noticed after about as long; a failover takes ms)
+TOKEN_GRACE_S = DEFAULT_LEASE_MS / 1000.0
 AGENT_EXIT_GRACE_S = 10.0  # agents leave by themselves after the last tick within this
 LOG_TAIL_LINES = 25
 # an agent ending so was killed from outside (a lost UAV, or stopped by us), not a crash
@@ -70,6 +75,7 @@ class Child:
     uav: int | None = None
     rc: int | None = None
     stopped: bool = False  # we stopped it: how it ended is not a crash
+    ended_at: float | None = None  # event-loop time at which it ended
 
     @property
     def running(self) -> bool:
@@ -117,6 +123,11 @@ class Launch:
 
     async def _reap(self, child: Child) -> None:
         child.rc = await child.proc.wait()
+        child.ended_at = asyncio.get_running_loop().time()
+        if child.role == "router" and not child.stopped and any(
+                c.role == "router" and c.running for c in self.children):
+            log.warning("%s %s: the mesh fails over to the other routers", child.name,
+                        describe_exit(child.rc))
         self.changed.set()
 
     def on_alive(self, key: str, alive: bool) -> None:
@@ -205,8 +216,17 @@ class Launch:
                 continue
             if c.role == "agent" and c.rc in _KILLED:
                 continue
+            if c.role == "router" and any(o.role == "router" and o is not c and (o.running or o.stopped)
+                                          for o in self.children):
+                continue  # several routers, another one served on: the mesh failed over (metrics.json)
             return c
         return None
+
+    def routers_lost(self, started_at: float) -> list[dict[str, Any]]:
+        """The routers that ended while the run went on (metrics.json ``routers``)."""
+        return [{"name": c.name, "exit": describe_exit(c.rc),
+                 "after_s": round(c.ended_at - started_at, 3) if c.ended_at is not None else None}
+                for c in self.children if c.role == "router" and c.rc is not None and not c.stopped]
 
     async def stop(self, children: list[Child] | None = None) -> None:
         """SIGTERM each running child's group, SIGKILL after the grace period."""
@@ -313,21 +333,25 @@ def _remove_stale_keys(base: Path) -> None:
 def run_multiprocess(s: Scenario, *, engine: Engine, out: Path, argv: list[str], figures: bool = True,
                      record: bool = True, rerun: str | None = None,
                      timeout_s: float = 60.0, secure: bool = True,
-                     agents_per_process: int = 1, wire: str = "per-uav") -> dict[str, Any]:
+                     agents_per_process: int = 1, wire: str = "per-uav", routers: int = 1) -> dict[str, Any]:
     """Run ``s`` as separate processes over Zenoh and write the run directory ``out``;
     returns its metrics document. ``secure`` (the default) protects the run's router with
     credentials made for this run (:func:`run_keys`); ``agents_per_process`` UAV agents
-    share each agent process (``swarm agent --id a,b,c``). Raises :class:`RuntimeFailure` if it fails,
+    share each agent process (``swarm agent --id a,b,c``); ``routers`` routers connected to
+    each other, every process given all their endpoints (it fails over when its router
+    goes; docs/PROTOCOL.md, "Several routers"). Raises :class:`RuntimeFailure` if it fails,
     :class:`KeyboardInterrupt` on Ctrl-C (every child is stopped either way)."""
     if not engine.multiprocess:
         raise ConfigError("--engine", "engine", f"not a multi-process engine: {engine!r}")
     out = check_out_dir(Path(out))
+    if not 1 <= routers <= MAX_ROUTERS:
+        raise ConfigError("--routers", str(routers), f"must be within [1, {MAX_ROUTERS}]")
     holder: dict[str, Any] = {}
     try:
         groups = group_ids(s.flight_formation.ids, agents_per_process)
         with run_keys(s, secure, [g for g in groups if len(g) > 1]) as kdir:
             asyncio.run(_launch(s, engine, out, argv, figures, record, rerun, timeout_s, kdir, holder,
-                                groups, wire))
+                                groups, wire, routers))
     finally:
         if "launch" in holder:
             holder["launch"].kill_all_now()
@@ -357,7 +381,7 @@ async def _read_ready(child: Child, timeout_s: float) -> str:
 async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figures: bool,
                   record: bool, rerun: str | None, timeout_s: float, kdir: Path | None,
                   holder: dict[str, Any], groups: list[tuple[int, ...]] | None = None,
-                  wire: str = "per-uav") -> None:
+                  wire: str = "per-uav", routers: int = 1) -> None:
     loop = asyncio.get_running_loop()
     task = asyncio.current_task()
     assert task is not None
@@ -388,9 +412,26 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
         try:
             deadline = loop.time() + timeout_s
             sec = ["--secure", str(kdir)] if kdir is not None else ["--insecure"]
-            router = await launch.spawn("router", "router", ["router", "--listen", "tcp/127.0.0.1:0", *sec],
-                                        stdout=asyncio.subprocess.PIPE)
-            endpoint = await _read_ready(router, timeout_s)
+            eps: list[str] = []  # each router connects to those started before it
+            # several secured routers speak TLS: a router that connected to another knows it
+            # by its certificate (the key set's access control admits it so; tcp/ has none)
+            listen = "tls/127.0.0.1:0" if kdir is not None and routers > 1 else "tcp/127.0.0.1:0"
+            for r in range(routers):
+                name = "router" if routers == 1 else f"router-{r + 1}"
+                peers = [a for ep in eps for a in ("--connect", ep)]
+                router = await launch.spawn(name, "router", ["router", "--listen", listen, *peers, *sec],
+                                            stdout=asyncio.subprocess.PIPE)
+                eps.append(await _read_ready(router, timeout_s))
+            endpoint = ",".join(eps)
+            started_at = loop.time()
+
+            def connect(j: int) -> list[str]:
+                """``--connect`` of the j-th client: every router, starting from router j mod
+                n (clients spread over the routers; each fails over to the next)."""
+                j %= len(eps)
+                return [a for ep in eps[j:] + eps[:j] for a in ("--connect", ep)]
+
+            grace = ["--token-grace-s", f"{TOKEN_GRACE_S:g}"] if routers > 1 else []
             if kdir is not None:
                 log.info("run %s: router at %s (secured; monitor: swarm monitor --connect %s --key %s)",
                          run, endpoint, endpoint, kdir / "monitor.json5")
@@ -398,15 +439,15 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
                 log.warning("run %s: router at %s, INSECURE (--insecure): anyone who reaches it can "
                             "join and steer the swarm", run, endpoint)
             keys = Keys(run)
-            mesh = Mesh.open(keys, loop, connect=[endpoint],
+            mesh = Mesh.open(keys, loop, connect=eps,
                              key=load_key(kdir / "launcher.json5") if kdir is not None else None)
             mesh.watch_liveliness(keys.alive_all, launch.on_alive)
             mesh.subscribe(keys.tick, launch.on_tick)
             scen = tmp / ".scenario.json"
             resolved_scenario_file(scen, s, argv)
             result = tmp / ".result"
-            wargs = ["world", str(scen), "--connect", endpoint, "--engine", engine.value, "--run", run,
-                     "--out", str(result), "--timeout-s", f"{timeout_s + 5:g}", *key_arg("world")]
+            wargs = ["world", str(scen), *connect(0), "--engine", engine.value, "--run", run,
+                     "--out", str(result), "--timeout-s", f"{timeout_s + 5:g}", *grace, *key_arg("world")]
             if not figures:
                 wargs.append("--no-figures")
             if not record:
@@ -417,10 +458,12 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
             await launch.spawn("world", "world", wargs)
             if rerun is not None:
                 await _start_monitor(launch, endpoint, rerun, tmp, deadline, key_arg("monitor"))
+            order = {g: j + 1 for j, g in enumerate(groups or [(int(u),) for u in f.ids])}
+
             def agent_args(g: tuple[int, ...]) -> list[str]:
                 """``swarm agent`` for UAVs ``g`` (several: composed, with the group's role)."""
-                return ["agent", "--id", ",".join(str(u) for u in g), "--connect", endpoint, "--run", run,
-                        "--timeout-s", f"{timeout_s + 5:g}", *key_arg(group_role(g))]
+                return ["agent", "--id", ",".join(str(u) for u in g), *connect(order.get(g, 1)), "--run", run,
+                        "--timeout-s", f"{timeout_s + 5:g}", *grace, *key_arg(group_role(g))]
 
             launch.agent_args = agent_args
             mesh.queryable(keys.launcher_all, launch.on_process_query)
@@ -440,6 +483,9 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
             if not (result / "metrics.json").exists():
                 raise RuntimeFailure(f"the world wrote no run directory:\n"
                                      f"{tail(logs / 'world.log')}")
+            lost_routers = launch.routers_lost(started_at)
+            if lost_routers:
+                _record_routers(result / "metrics.json", routers, lost_routers)
             for p in result.iterdir():
                 os.replace(p, tmp / p.name)
             result.rmdir()
@@ -471,6 +517,19 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
         finally:
             loop.remove_signal_handler(signal.SIGTERM)
     holder["out"] = st.out  # type: ignore[assignment]
+
+
+def _record_routers(metrics: Path, n: int, lost: list[dict[str, Any]]) -> None:
+    """Several routers, some lost during the run: ``metrics.json`` says which and when, and
+    its verdict is at least ``degraded`` (the run went on through the others)."""
+    doc = json.loads(metrics.read_text())
+    doc["routers"] = {"n": n, "lost": lost}
+    v = doc.setdefault("verdict", {"status": "ok", "reasons": []})
+    for r in lost:
+        v["reasons"].append(f"{r['name']} {r['exit']} {r['after_s']:g} s into the run: the mesh failed over "
+                            f"to the other routers")
+    v["status"] = worst([v.get("status", "ok"), "degraded"])
+    write_json(metrics, doc, sort_keys=False)  # inside the run's staging directory
 
 
 async def _start_monitor(launch: Launch, endpoint: str, mode: str, tmp: Path,

@@ -38,19 +38,22 @@ def bound_endpoints(listen: Sequence[str]) -> list[str]:
     return out
 
 
-def run_router(listen: Sequence[str], *, secure: Path | None = None) -> int:
+def run_router(listen: Sequence[str], *, secure: Path | None = None, connect: Sequence[str] = ()) -> int:
     """Serve ``listen`` until SIGINT/SIGTERM; ``secure``: a key set's directory (its
-    credentials, access control list, size limits and TLS certificate)."""
+    credentials, access control list, size limits and TLS certificate); ``connect``: the
+    other routers of the mesh (several routers: every client lists them all and fails
+    over to the next when its router goes; docs/PROTOCOL.md, "Several routers")."""
     die_with_parent()
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
     try:
-        session = open_session(mode="router", listen=listen, secure=secure)
+        session = open_session(mode="router", listen=listen, connect=connect, secure=secure)
     except ConnectionError as e:
         log.error("%s", e)
         return 1
     try:
         eps = bound_endpoints(listen)
-        log.info("router %s listening on %s (%s)", session.zid(), ", ".join(eps),
+        log.info("router %s listening on %s%s (%s)", session.zid(), ", ".join(eps),
+                 f", connected to {', '.join(connect)}" if connect else "",
                  f"secured by {secure}" if secure is not None else "INSECURE: anyone may join")
         print("ready " + " ".join(eps), flush=True)
         sig = signal.sigwait({signal.SIGINT, signal.SIGTERM})

@@ -51,6 +51,7 @@ class WorldOptions:
     key: Key | None = None  # credentials for a secured router
     wire: str = "per-uav"  # or "batched": one message per agent process and tick each way
     groups: tuple[tuple[int, ...], ...] = ()  # batched: the UAVs of each agent process
+    token_grace_s: float = 0.0  # a UAV's token gone is a lost UAV only if not back within this, s
 
 
 class WorldShell:
@@ -61,7 +62,8 @@ class WorldShell:
         self.mesh = mesh
         self.keys = mesh.keys
         self.node = WorldNode(s, s.flight_formation, opts.run, opts.engine, timeout_s=opts.timeout_s,
-                              record=True, world_id=str(mesh.session.zid()))
+                              record=True, world_id=str(mesh.session.zid()),
+                              token_grace_s=opts.token_grace_s)
         lockstep = opts.engine is Engine.LOCKSTEP
         ids = self.node.ids
         # lockstep: nothing may be lost; realtime: poses drop under congestion (newest wins),

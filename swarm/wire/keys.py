@@ -48,6 +48,8 @@ from swarm.core.errors import ConfigError
 from swarm.core.formation import Formation
 
 KEYS_FORMAT = 1
+ROUTER_ROLE = "router"  # the user a router connects to another router of the mesh as
+ROUTER_CN = "bearing-swarm router"  # the common name of the set's router certificate
 ALL_RUNS = "*"
 # every message kind of zenoh's ACL
 _ALL = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
@@ -141,12 +143,19 @@ def acl(ids: Sequence[int], run: str = ALL_RUNS, groups: Sequence[Sequence[int]]
         _rule("uav-watch", ["declare_liveliness_subscriber", "liveliness_query"], [f"{p}/alive/**"]),
         _rule("uav-ask", ["query"], [f"{p}/world/config"]),
     ]
+    # another router of the mesh (several routers): everything, both ways. The router that
+    # listens knows it by its password (user ``router``); the one that connected knows the
+    # listener by its TLS certificate, which only the set's routers hold
+    rules.append(_rule("router-all", _ALL, [f"{p}/**"], ("ingress", "egress")))
     subjects = [{"id": r, "usernames": [r]} for r in roles(ids, groups)]
+    subjects.append({"id": ROUTER_ROLE, "usernames": [ROUTER_ROLE]})
+    subjects.append({"id": "router-cert", "cert_common_names": [ROUTER_CN]})
     policies = [
         {"id": "world", "rules": ["receive", "world-put", "world-token", "world-config", "world-watch",
                                   "world-ask"], "subjects": ["world"]},
         {"id": "launcher", "rules": ["receive", "launcher-answer", "launcher-watch", "launcher-time"],
          "subjects": ["launcher"]},
+        {"id": ROUTER_ROLE, "rules": ["router-all"], "subjects": [ROUTER_ROLE, "router-cert"]},
         {"id": "monitor", "rules": ["receive", "monitor-watch", "monitor-ask"], "subjects": ["monitor"]},
     ]
     for u in ids:
@@ -212,7 +221,7 @@ def make_tls(dir: Path, sans: Iterable[str] = (), days: int = 365) -> None:
                                        encipher_only=False, decipher_only=False), critical=True)
           .sign(ca_key, hashes.SHA256()))
     key = ec.generate_private_key(ec.SECP256R1())
-    cert = (x509.CertificateBuilder().subject_name(_name("bearing-swarm router")).issuer_name(ca.subject)
+    cert = (x509.CertificateBuilder().subject_name(_name(ROUTER_CN)).issuer_name(ca.subject)
             .public_key(key.public_key()).serial_number(x509.random_serial_number())
             .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
             .add_extension(x509.SubjectAlternativeName(_sans(sans)), critical=False)
@@ -242,11 +251,15 @@ def client_fragment(ca_pem: bytes, user: str, password: str) -> dict[str, Any]:
                           "link": {"tls": {"root_ca_certificate_base64": base64.b64encode(ca_pem).decode()}}}}
 
 
-def router_fragment(dir: Path, ids: Sequence[int], run: str,
+def router_fragment(dir: Path, ids: Sequence[int], run: str, router_password: str,
                     groups: Sequence[Sequence[int]] = ()) -> dict[str, Any]:
-    return {"transport": {"auth": {"usrpwd": {"dictionary_file": str(dir / "passwords.txt")}},
+    """A router's config: the clients' passwords, its certificate, and (several routers)
+    the credentials it connects to the others with and the CA it checks them by."""
+    return {"transport": {"auth": {"usrpwd": {"dictionary_file": str(dir / "passwords.txt"),
+                                              "user": ROUTER_ROLE, "password": router_password}},
                           "link": {"tls": {"listen_certificate": str(dir / "router-cert.pem"),
-                                           "listen_private_key": str(dir / "router-key.pem")}}},
+                                           "listen_private_key": str(dir / "router-key.pem"),
+                                           "root_ca_certificate": str(dir / "ca.pem")}}},
             "access_control": acl(ids, run, groups), "low_pass_filter": size_filter(run)}
 
 
@@ -269,9 +282,11 @@ def make_keys(dir: Path, f: Formation, *, run: str = ALL_RUNS, sans: Iterable[st
         os.chmod(dir, 0o700)
         ids = [int(u) for u in f.ids]
         users = {r: secrets.token_hex(16) for r in roles(ids, groups)}
-        _private(dir / "passwords.txt", "".join(f"{u}:{pw}\n" for u, pw in users.items()))
+        router_pw = secrets.token_hex(16)
+        _private(dir / "passwords.txt", "".join(f"{u}:{pw}\n" for u, pw in
+                                                 [*users.items(), (ROUTER_ROLE, router_pw)]))
         make_tls(dir, sans)
-        _private(dir / "router.json5", json.dumps(router_fragment(dir, ids, run, groups), indent=1))
+        _private(dir / "router.json5", json.dumps(router_fragment(dir, ids, run, router_pw, groups), indent=1))
         ca_pem = (dir / "ca.pem").read_bytes()
         for user, pw in users.items():
             _private(dir / f"{user}.json5", json.dumps(client_fragment(ca_pem, user, pw), indent=1))

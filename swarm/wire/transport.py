@@ -76,7 +76,8 @@ def session_config(*, mode: str = "client", connect: Sequence[str] = (),
         # the set's own files wherever the directory now is (copied, moved, mounted)
         for where, name in (("transport/auth/usrpwd/dictionary_file", "passwords.txt"),
                             ("transport/link/tls/listen_certificate", "router-cert.pem"),
-                            ("transport/link/tls/listen_private_key", "router-key.pem")):
+                            ("transport/link/tls/listen_private_key", "router-key.pem"),
+                            ("transport/link/tls/root_ca_certificate", "ca.pem")):
             c.insert_json5(where, json.dumps(str(d / name)))
     elif key is not None:
         c = key.config()
