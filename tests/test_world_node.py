@@ -35,6 +35,7 @@ class FakeBus:
     s: Scenario
     seed: int = 0
     drop_cmd_of: set[int] = field(default_factory=set)  # agents whose commands are never sent
+    drop_state: set[tuple[int, int]] = field(default_factory=set)  # (uav, seq): lost once in transit
     now: float = 0.0
     groups: tuple[tuple[int, ...], ...] = ()  # composed processes: their agents step as one batch
 
@@ -81,7 +82,11 @@ class FakeBus:
                     node.on_tick(m)
                     node.skip_to(m.seq + 1)
                     continue
-                node.on_tick(m)
+                if node.on_tick(m):  # a repeat of a tick it answered: its two newest states again
+                    if node.prev_state is not None:
+                        self._send_state(uid, node.prev_state)
+                    assert node.last is not None
+                    self._publish(uid, node.last)
             elif kind == "pose":
                 node.on_pose(m)
             elif kind == "neighbors":
@@ -105,13 +110,19 @@ class FakeBus:
                     for nd, out in zip(core.nodes, core.step_lockstep(), strict=True):
                         self._publish(nd.uav, out)
 
-    def _publish(self, uid: int, out: Any) -> None:
-        payload = codec.encode(out.state)
+    def _send_state(self, uid: int, state: Any) -> None:
+        if (uid, state.seq) in self.drop_state:  # lost in transit (a router that died), once
+            self.drop_state.discard((uid, state.seq))
+            return
+        payload = codec.encode(state)
         for v in self.followers[uid]:  # every agent that subscribed to uid's states
             if v in self.nodes and uid in self.nodes[v].listen:
                 msg = codec.decode("state", payload, sender=uid)
                 self.nodes[v].on_leader_state(msg, payload, now=msg.t_s)
         self.world.on_message("state", codec.decode("state", payload, sender=uid), now=self.now)
+
+    def _publish(self, uid: int, out: Any) -> None:
+        self._send_state(uid, out.state)
         if uid not in self.drop_cmd_of:
             cmd = codec.decode("cmd", codec.encode(out.cmd), sender=uid)
             self.world.on_message("cmd", cmd, now=self.now)
@@ -282,10 +293,26 @@ def test_a_silent_agent_gets_the_tick_again_then_the_run_goes_on() -> None:
     bus.now = RESEND_S
     repeat = w.poll(bus.now)
     assert w.resends == 1
-    assert [type(a.msg).__name__ for a in repeat] == ["ObstaclesMsg", "WorldPose", "TickMsg"]
-    assert all(getattr(a.msg, "uav", 4) == 4 for a in repeat)  # only for the one that is late
+    # to every live agent: one that answered publishes its two newest states again (which a
+    # pending follower may lack)
+    assert [type(a.msg).__name__ for a in repeat] == ["ObstaclesMsg", "WorldPose"] * 5 + ["TickMsg"]
+    assert [a.msg.uav for a in repeat[:-1:2]] == [1, 2, 3, 4, 5]  # type: ignore[union-attr]
     bus.lose(4)  # it never answers: its process dies
     assert w.poll(bus.now) and w.k == 1  # tick 0 recorded without it
+
+
+@pytest.mark.parametrize("lost", [{(1, 50)}, {(1, 50), (2, 120), (3, 121)}])
+def test_leader_states_lost_in_transit_are_waited_for_and_the_run_stays_exact(lost: set[tuple[int, int]]) -> None:
+    """A state the transport lost (a router died holding it), though a newer one of the
+    same leader arrives: the follower does not step on an older state (it waits: a hole in
+    the leader's seqs), the world repeats the tick to every agent, the leader publishes its
+    two newest states again, and the run is the in-process run bit for bit."""
+    s = load_scenario("v-straight", ["duration_s=4.0"])
+    bus = FakeBus(s, 0, drop_state=set(lost))
+    w = bus.fly()
+    assert not bus.drop_state  # each was dropped
+    same_as_inprocess(s, w)
+    assert 1 <= w.resends <= len(lost) and not w.ledger.lost
 
 
 def test_start_up_times_out_naming_the_missing_agents() -> None:

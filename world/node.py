@@ -12,8 +12,9 @@ Two clocks (docs/PROTOCOL.md, "The two clocks"):
 - lockstep: before tick k, its process faults (a kill waits for the launcher's
   confirmation; a restart due at k + 1 waits for the fresh agent's token); then the
   obstacles and poses of every live UAV and the tick; then the commands of tick k of
-  every live agent (the tick is sent again after ``RESEND_S`` to those that have not
-  answered); then the tick is recorded and the world steps;
+  every live agent (the tick is sent again after ``RESEND_S`` while one has not
+  answered: to every live agent, whose answer is then its two newest states again); then
+  the tick is recorded and the world steps;
 - realtime: tick k at ``t0 + k dt`` of the shell's clock, on the newest commands.
 
 After the last tick: the agents' fault-layer counters (if the run has faults), the
@@ -528,7 +529,9 @@ class WorldNode:
                 self.resends += 1
                 log.warning("tick %d: no command yet from %s after %.1f s: sending the tick again",
                             self.k, sorted(self.pending), now - self._tick_sent_at)
-                self._send_tick(only=set(self.pending))
+                # to every live agent: one that answered publishes its two newest states
+                # again, which a pending follower may lack (lost in a router that died)
+                self._send_tick(only={u for i, u in enumerate(self.ids) if self.ledger.alive[i]})
                 self._wait_until = min(now + RESEND_S, self._tick_sent_at + self.stall_s)
             return False
         if st == _COLLECT:

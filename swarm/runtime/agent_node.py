@@ -147,6 +147,11 @@ class AgentNode:
         self._neighbors: dict[int, NeighborsMsg] = {}  # by seq (lockstep: tick k's is used)
         self.tick: TickMsg | None = None
         self.rx_seq = dict.fromkeys(self.listen, -1)  # newest seq received (before the link)
+        # lockstep: the recent seqs received of each leader (a hole in them is a state the
+        # transport lost, e.g. in a router that died: waited for, the world asks again)
+        self._got: dict[int, set[int]] = {}
+        self.duplicates = 0  # states received twice (a world's repeat): dropped, not delivered again
+        self.prev_state: StateMsg | None = None  # lockstep: the state before :attr:`last`'s
         self._pending = DelayQueue()
         self.next_seq = 0  # lockstep: the next tick to step
         self.prev_lost: frozenset[int] = frozenset()  # lost in the newest earlier tick
@@ -345,7 +350,18 @@ class AgentNode:
         """
         if msg.uav not in self.rx_seq or not self._admit("state", msg.seq, msg.t_s):
             return
-        if msg.seq < self.rx_seq[msg.uav]:  # a leader publishes each seq once (a repeat: again)
+        if self.lockstep:
+            got = self._got.setdefault(msg.uav, set())
+            if msg.seq in got:  # a leader's repeat of a seq this agent holds
+                self.duplicates += 1
+                return
+            if msg.seq < self.rx_seq[msg.uav] - self.window:
+                self.rejected["state"] += 1
+                return
+            got.add(msg.seq)  # a late one (the repeat of one the transport lost) is taken
+            if len(got) > 4 * self.window:
+                got.difference_update([q for q in got if q < msg.seq - 2 * self.window])
+        elif msg.seq < self.rx_seq[msg.uav]:  # a leader publishes each seq once
             self.rejected["state"] += 1
             return
         if msg.seq > self.rx_seq[msg.uav]:
@@ -376,7 +392,10 @@ class AgentNode:
         """The inbox's rank of a state of ``leader`` with ``seq`` (read in zenoh's callback,
         before decoding): its seq, or None (dropped there) for one older than the newest
         held or beyond the window."""
-        if seq is None or seq < self.rx_seq.get(leader, -1) or seq > self.anchor + self.window:
+        newest = self.rx_seq.get(leader, -1)
+        if seq is None or seq > self.anchor + self.window:
+            return None
+        if seq < newest and not (self.lockstep and seq >= newest - self.window):  # lockstep: a late one
             return None
         return seq
 
@@ -426,9 +445,17 @@ class AgentNode:
         # losses at once: its state of seq k-1 may have been routed before the
         # subscription) is not waited for until its first state arrives
         prev = self.prev_lost
-        return all(self.rx_seq[lid] >= k - 1 or lid in lost or lid in prev
+        return all((self.rx_seq[lid] >= k - 1 and not self._hole(lid, k - 1)) or lid in lost or lid in prev
                    or (self.rx_seq[lid] < 0 and self._late.get(lid, -2) >= k - 1)
                    for lid in self.leaders)
+
+    def _hole(self, lid: int, seq: int) -> bool:
+        """Lockstep: leader ``lid``'s state ``seq`` is missing between ones received (the
+        transport lost it: a router died holding it); the agent waits for it, and the world,
+        which then lacks this agent's command, repeats the tick to every agent, whose
+        leaders publish their two newest states again (:attr:`prev_state`)."""
+        got = self._got.get(lid)
+        return bool(got) and seq not in got and min(got) < seq
 
     def skip_to(self, seq: int) -> None:
         """A restarted process: its first step is tick ``seq`` or later."""
@@ -498,6 +525,7 @@ class AgentNode:
                                                          if out.stale[r, j]}))
         state = StateMsg(self.uav, pose.seq, pose.t_s, pose.x_m, pose.y_m, pose.psi_rad, a_m, mode,
                          stale, wall_ns)
+        self.prev_state = self.last.state if self.last is not None else None
         self.last = Outputs(cmd, state)
         return self.last
 

@@ -269,22 +269,27 @@ class AgentShell:
 
     def _publish(self, out: Outputs) -> None:
         """State first (followers wait for it), stamped with the wall clock at publish."""
-        state = dataclasses.replace(out.state, wall_ns=time.time_ns())
-        payload = codec.encode(state)
-        self._pub_state.put(payload)
-        for f in self.local_followers:  # after this handler: as a sample from the router would
-            self.loop.call_soon(f._on_local_state, state, payload)
+        self._publish_state(out.state)
         if self._pub_cmd is not None:
             self._pub_cmd.put(codec.encode(out.cmd))
         else:
             assert self.group is not None
             self.group.put_cmd(self, out.cmd)
 
+    def _publish_state(self, state: StateMsg) -> None:
+        state = dataclasses.replace(state, wall_ns=time.time_ns())
+        payload = codec.encode(state)
+        self._pub_state.put(payload)
+        for f in self.local_followers:  # after this handler: as a sample from the router would
+            self.loop.call_soon(f._on_local_state, state, payload)
+
     def _republish(self) -> None:
         node = self.node
         if node is not None and node.last is not None:
             log.info("world repeated tick %d: publishing seq %d again", node.tick.seq if node.tick
                      else -1, node.last.cmd.seq)
+            if node.prev_state is not None:  # a follower may lack this one (lost in a router)
+                self._publish_state(node.prev_state)
             self._publish(node.last)
 
     def _step_lockstep(self) -> None:
