@@ -319,3 +319,64 @@ def test_dask_cluster_across_namespaces(prefix: str, tmp_path: Path) -> None:
         for p in reversed(procs):
             stop(p, 20.0)
         net.teardown()
+
+
+def test_two_routers_on_two_hosts_survive_a_cut_link(prefix: str, tmp_path: Path) -> None:
+    """deploy/README.md's two routers: router-1 in host 0, router-2 in host 1 (connected
+    to router-1, over TLS with the set's router credentials), the world and the agents in
+    host 2, each given both routers (half the agents start from router-2). router-1's
+    link is cut mid-run (``ip link set eth0 down``: no socket closes, the routers' 1 s
+    lease notices it): the realtime run completes, nobody lost, the outage recorded."""
+    subnet = "10.79.0"
+    sys.path.insert(0, str(ROOT))
+    from bench.kernel_faults import Net  # namespaces as deploy/netns.sh builds them
+    from swarm.runtime.launch import TOKEN_GRACE_S  # what swarm run --routers 2 passes
+
+    keys = tmp_path / "keys"
+    r = subprocess.run(swarm_cmd("keys", str(keys), "--formation", "v", "--run", "two",
+                                 "--san", f"{subnet}.1", "--san", f"{subnet}.2"),
+                       env=child_env(), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    net = Net(prefix, subnet, 3)
+    r1, r2 = f"tls/{subnet}.1:7447", f"tls/{subnet}.2:7447"
+    procs: list[subprocess.Popen[bytes]] = []
+    logs = tmp_path / "logs"
+    logs.mkdir()
+
+    def start(host: int, name: str, *args: str) -> subprocess.Popen[bytes]:
+        p = subprocess.Popen(["ip", "netns", "exec", net.host(host), *swarm_cmd(*args)], env=child_env(),
+                             stdout=subprocess.PIPE, stderr=open(logs / f"{name}.log", "wb"))  # noqa: SIM115
+        procs.append(p)
+        return p
+
+    try:
+        net.build()
+        for i, (host, extra) in enumerate(((0, []), (1, ["--connect", r1]))):
+            p = start(host, f"router-{i + 1}", "router", "--listen", "tls/0.0.0.0:7447", *extra,
+                      "--lease-ms", "1000", "--secure", str(keys))
+            assert p.stdout is not None and p.stdout.readline().startswith(b"ready")
+        out = tmp_path / "run"
+        world = start(2, "world", "world", "v-straight", "--engine", "realtime", "--set", "duration_s=14",
+                      "--run", "two", "--out", str(out), "--no-figures", "--no-record",
+                      "--connect", r1, "--connect", r2, "--token-grace-s", f"{TOKEN_GRACE_S:g}",
+                      "--key", str(keys / "world.json5"))
+        for u in range(1, 6):
+            order = [r2, r1] if u % 2 else [r1, r2]
+            start(2, f"agent-{u}", "agent", "--id", str(u), "--run", "two", "--connect", order[0],
+                  "--connect", order[1], "--token-grace-s", f"{TOKEN_GRACE_S:g}",
+                  "--key", str(keys / f"uav-{u}.json5"))
+        wait_for(lambda: b"all 5 agents up" in (logs / "world.log").read_bytes(), 90, "the run to start")
+        subprocess.run(["ip", "-n", net.host(0), "link", "set", "eth0", "down"], check=True)
+        assert world.wait(120) == 0, (logs / "world.log").read_text()[-3000:]
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["lost"] == [] and m["verdict"]["status"] == "degraded", m["verdict"]
+        o = m["runtime"]["outage"]
+        # the world was on router-1: every UAV's token went with it and came back via router-2
+        assert {t["uav"] for t in o["tokens_back"]} == {1, 2, 3, 4, 5}, o
+        assert o["reconnect_ms_max"] < 1e3 * TOKEN_GRACE_S
+        # while the link was cut nothing came through router-1: commands were missed
+        assert o["commands_missed_total"] > 0
+    finally:
+        for p in reversed(procs):
+            stop(p, 20.0)
+        net.teardown()

@@ -71,6 +71,30 @@ def test_realtime_node_uses_newest_data() -> None:
     assert n.batch.leaders.seq[0, 0] == 5
 
 
+def test_realtime_node_takes_the_world_back_after_an_outage_longer_than_its_window() -> None:
+    """Realtime: nothing from the world for 3 s (a router failover through a cut link)
+    while the agent's control loop runs on its clock; the messages after the outage are
+    seqs 150 ahead of the newest tick held, beyond the 1 s window, and are taken: the
+    window is anchored on the agent's own clock too. A seq beyond the clock's window is
+    still refused."""
+    s = load_scenario("v-straight")
+    f = s.flight_formation
+    n = AgentNode(s, f, 2, engine="realtime")
+    n.on_tick(TickMsg(10, 0.2))
+    n.on_pose(WorldPose(2, 10, 0.2, -10.0, 10.0, 0.0, 0))
+    n.on_obstacles(ObstaclesMsg(2, 0, 0.0, ()))
+    for j in range(1, 151):  # its control loop on its own clock: the last pose, aging
+        n.step_realtime(0.2 + j * 0.02)
+    k = 160
+    n.on_tick(TickMsg(k, k * 0.02))
+    assert n.pose.seq == 10 and n.on_pose(WorldPose(2, k, k * 0.02, -9.0, 10.0, 0.0, 0))
+    assert n.tick is not None and n.tick.seq == k and n.pose.seq == k
+    assert not n.rejected
+    far = k + n.window + 1
+    assert not n.on_pose(WorldPose(2, far, far * 0.02, -9.0, 10.0, 0.0, 0))
+    assert n.rejected["pose"] == 1
+
+
 def test_corrupted_delivery_is_dropped() -> None:
     from faults.layer import Delivery
 

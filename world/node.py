@@ -164,7 +164,9 @@ class WorldNode:
         self._gone: dict[int, tuple[float, float]] = {}  # uav -> (shell time, t_s) its token went
         self.outages: list[dict[str, Any]] = []  # tokens that went and came back within the grace
         self.cmd_gaps = np.zeros(n, dtype=np.int64)  # realtime: commands of a tick never received
-        self.max_cmd_gap_s = np.zeros(n)  # realtime: the longest time without a new command, s
+        # realtime: per UAV the oldest command the world flew, in ticks (tick k on a command
+        # of tick cmd_seq: k - cmd_seq; an agent cut off flies its last command ever older)
+        self.max_cmd_age = np.zeros(n, dtype=np.int64)
 
     # ------------------------------------------------------------ status
     @property
@@ -228,8 +230,6 @@ class WorldNode:
         i = self.index[msg.uav]
         if not self.ledger.alive[i]:
             return False
-        if not self.lockstep and self._heard[i] != np.inf and self._stage != _STARTING:
-            self.max_cmd_gap_s[i] = max(self.max_cmd_gap_s[i], now - self._heard[i])
         self._heard[i] = now
         if self.lockstep:
             if self._stage != _COMMANDS or msg.seq != self.k or msg.uav not in self.pending:
@@ -421,6 +421,9 @@ class WorldNode:
     def _finish_tick(self, behind_s: float = 0.0) -> None:
         self._tick_ended = True
         k = self.k
+        if not self.lockstep and k > 0:
+            age = np.where(self.ledger.alive & (self.cmd_seq >= 0), k - self.cmd_seq, 0)
+            np.maximum(self.max_cmd_age, age, out=self.max_cmd_age)
         self.ticker.finish(self.cmd, self.mode, self.target, self.a_m, self._clearance,
                            stale=self._stale_rows() if self.track_faults else None,
                            safety=None if self.safety is None else self.safety.copy())
@@ -698,13 +701,13 @@ class WorldNode:
     def outage_stats(self) -> dict[str, Any]:
         """Several routers (a token grace): the tokens that went and came back (when, and
         for how long: a process's reconnection as the world saw it), and per UAV the
-        commands of ticks never received and the longest time without one (realtime)."""
+        commands of ticks never received and the oldest command flown (realtime)."""
         gaps = {str(u): int(g) for u, g in zip(self.ids, self.cmd_gaps.tolist(), strict=True) if g}
         return {"token_grace_s": self.token_grace_s, "tokens_back": list(self.outages),
                 "reconnect_ms_max": max((o["token_gap_ms"] for o in self.outages), default=None),
                 "commands_missed": gaps, "commands_missed_total": int(self.cmd_gaps.sum()),
-                "max_command_gap_ms": {str(u): round(1e3 * g, 3)
-                                       for u, g in zip(self.ids, self.max_cmd_gap_s.tolist(), strict=True)}
+                "max_command_age_ms": {str(u): round(1e3 * a * self.sim.dt, 3)
+                                       for u, a in zip(self.ids, self.max_cmd_age.tolist(), strict=True)}
                 if not self.lockstep else None}
 
     def check(self) -> None:

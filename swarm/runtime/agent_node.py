@@ -152,6 +152,7 @@ class AgentNode:
         self._got: dict[int, set[int]] = {}
         self.duplicates = 0  # states received twice (a world's repeat): dropped, not delivered again
         self.prev_state: StateMsg | None = None  # lockstep: the state before :attr:`last`'s
+        self._clock_s = 0.0  # realtime: the simulated time of the newest control step, s
         self._pending = DelayQueue()
         self.next_seq = 0  # lockstep: the next tick to step
         self.prev_lost: frozenset[int] = frozenset()  # lost in the newest earlier tick
@@ -251,8 +252,14 @@ class AgentNode:
     @property
     def anchor(self) -> int:
         """The newest tick this agent holds (the world's tick in its config reply before the
-        first): what a message's ``seq`` is checked against."""
-        return self.tick.seq if self.tick is not None else self.start_tick
+        first), in realtime at least the tick of its own clock (the simulated time of its
+        newest control step): what a message's ``seq`` is checked against. (Anchored on
+        ticks alone, an outage longer than the window, a router failover say, would have
+        put every later message out of it for good.)"""
+        a = self.tick.seq if self.tick is not None else self.start_tick
+        if not self.lockstep and self._clock_s > 0.0:
+            a = max(a, int(self._clock_s / self.dt))
+        return a
 
     def _admit(self, kind: str, seq: int, t_s: float) -> bool:
         """True if a message of tick ``seq`` at ``t_s`` may be used: at most ``window``
@@ -477,6 +484,8 @@ class AgentNode:
         """One control period at the agent's simulated time ``now`` on the newest data."""
         if self.pose is None:
             return None
+        if math.isfinite(now):
+            self._clock_s = max(self._clock_s, now)
         self._fly()
         self._feed(now)
         return self._step(self.pose, now, wall_ns)

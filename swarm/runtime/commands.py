@@ -64,6 +64,9 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
                    help="endpoint to listen on (default tcp/127.0.0.1:7447; port 0: any free port)")
     p.add_argument("--connect", "-e", action="append", default=[], metavar="ENDPOINT",
                    help="another router of the mesh to connect to (several routers; repeatable)")
+    p.add_argument("--lease-ms", type=int, default=None, metavar="MS",
+                   help="this router's lease: its clients notice a cut link after about this long "
+                        "and fail over (several routers; zenoh's default 10000)")
     sec = p.add_mutually_exclusive_group(required=True)
     sec.add_argument("--secure", type=Path, metavar="DIR",
                      help="serve with the credentials, ACL and TLS of this key set (swarm keys)")
@@ -116,7 +119,10 @@ def cmd_router(args: argparse.Namespace) -> int:
         for name in ("router.json5", "passwords.txt", "router-cert.pem", "router-key.pem"):
             if not (secure / name).is_file():
                 raise ConfigError(str(secure / name), "--secure", "missing from the key set")
-    return run_router(listen, secure=secure, connect=endpoints(args.connect) if args.connect else ())
+    if args.lease_ms is not None and not 100 <= args.lease_ms <= 600_000:
+        raise ConfigError("--lease-ms", str(args.lease_ms), "must be within [100, 600000] ms")
+    return run_router(listen, secure=secure, connect=endpoints(args.connect) if args.connect else (),
+                      lease_ms=args.lease_ms)
 
 
 def resolved_scenario_file(path: Path, scenario: Any, argv: list[str]) -> None:

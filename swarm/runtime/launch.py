@@ -48,7 +48,7 @@ from swarm.runtime.lifecycle import PARENT_ENV
 from swarm.runtime.world_proc import EXIT_OUTPUT
 from swarm.wire.codec import decode
 from swarm.wire.keys import ALL_RUNS, group_ids, group_role, load_key, make_keys
-from swarm.wire.transport import DEFAULT_LEASE_MS, Keys, Mesh
+from swarm.wire.transport import DEFAULT_LEASE_MS, FAILOVER_OPEN_TIMEOUT_MS, Keys, Mesh
 from world.sim import n_ticks
 from world.verdict import worst
 
@@ -56,9 +56,11 @@ log = logging.getLogger(__name__)
 
 STOP_GRACE_S = 5.0  # SIGTERM, then SIGKILL after this
 MAX_ROUTERS = 4  # swarm run --routers: at most this many
-# several routers: a token gone is a lost process only if not back within this, s (the
-# agents' own lease: a frozen process is noticed after about as long; a failover takes ms)
-TOKEN_GRACE_S = DEFAULT_LEASE_MS / 1000.0
+# several routers: a token gone is a lost process only if not back within this, s. A
+# token goes when its router is noticed gone (at once if it died, after its lease if its
+# link was cut) and is back once the client is on the next router: at once after a death,
+# after one unanswered attempt (FAILOVER_OPEN_TIMEOUT_MS) after a cut; a lease of margin
+TOKEN_GRACE_S = (FAILOVER_OPEN_TIMEOUT_MS + DEFAULT_LEASE_MS) / 1000.0
 AGENT_EXIT_GRACE_S = 10.0  # agents leave by themselves after the last tick within this
 LOG_TAIL_LINES = 25
 # an agent ending so was killed from outside (a lost UAV, or stopped by us), not a crash
@@ -419,6 +421,8 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
             for r in range(routers):
                 name = "router" if routers == 1 else f"router-{r + 1}"
                 peers = [a for ep in eps for a in ("--connect", ep)]
+                if routers > 1:  # a cut link is noticed as soon as a frozen agent is
+                    peers += ["--lease-ms", str(DEFAULT_LEASE_MS)]
                 router = await launch.spawn(name, "router", ["router", "--listen", listen, *peers, *sec],
                                             stdout=asyncio.subprocess.PIPE)
                 eps.append(await _read_ready(router, timeout_s))

@@ -38,15 +38,19 @@ def bound_endpoints(listen: Sequence[str]) -> list[str]:
     return out
 
 
-def run_router(listen: Sequence[str], *, secure: Path | None = None, connect: Sequence[str] = ()) -> int:
+def run_router(listen: Sequence[str], *, secure: Path | None = None, connect: Sequence[str] = (),
+               lease_ms: int | None = None) -> int:
     """Serve ``listen`` until SIGINT/SIGTERM; ``secure``: a key set's directory (its
     credentials, access control list, size limits and TLS certificate); ``connect``: the
     other routers of the mesh (several routers: every client lists them all and fails
-    over to the next when its router goes; docs/PROTOCOL.md, "Several routers")."""
+    over to the next when its router goes; docs/PROTOCOL.md, "Several routers");
+    ``lease_ms``: its own lease, how soon its clients and the other routers notice it is
+    gone when its link is cut (no socket closes then; zenoh's default is 10 s)."""
     die_with_parent()
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
     try:
-        session = open_session(mode="router", listen=listen, connect=connect, secure=secure)
+        session = open_session(mode="router", listen=listen, connect=connect, secure=secure,
+                               lease_ms=lease_ms)
     except ConnectionError as e:
         log.error("%s", e)
         return 1

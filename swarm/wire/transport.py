@@ -33,6 +33,7 @@ from swarm.wire.keys import Key, check_router_tls, diagnose_refusal, size_filter
 log = logging.getLogger(__name__)
 
 EXPRESS = os.environ.get("SWARM_ZENOH_EXPRESS", "0") == "1"  # for measurements
+FAILOVER_OPEN_TIMEOUT_MS = 1000  # several routers: the time a client gives one to answer
 DEFAULT_LEASE_MS = 1000  # agents: a frozen process is noticed after about 0.75 s
 MAX_WAITING_KEYS = 4096  # keys with a sample waiting for the event loop, at most
 MAX_WAITING_EVENTS = 4096  # liveliness changes and queries waiting, at most
@@ -99,6 +100,10 @@ def session_config(*, mode: str = "client", connect: Sequence[str] = (),
     c.insert_json5("transport/shared_memory/enabled", "false")
     if lease_ms is not None:
         c.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
+    if mode == "client" and len(connect) > 1:
+        # several routers: a router whose link is cut does not refuse a connection, it
+        # does not answer; give up on it after this and try the next (zenoh: 10 s)
+        c.insert_json5("transport/unicast/open_timeout", json.dumps(FAILOVER_OPEN_TIMEOUT_MS))
     if connect_timeout_ms is not None:
         c.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
     return c
