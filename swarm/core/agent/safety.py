@@ -38,6 +38,7 @@ in-process engine).
 from __future__ import annotations
 
 import math
+from bisect import bisect_left, bisect_right
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -111,6 +112,14 @@ def _world_velocity(trig: Array, u: Array) -> Array:
     return vw
 
 
+def _argmin(xs: list[float]) -> int:
+    """``np.argmin`` of a list: the first minimum, or the first NaN if there is one."""
+    for k, x in enumerate(xs):
+        if x != x:
+            return k
+    return xs.index(min(xs))
+
+
 def _pair_constraints(dp: Array, v: Array, d2: float, g2: float) -> tuple[Array, Array]:
     """The pair barriers a . v_i >= b of offsets ``dp`` = p_i - p_j (k, 2) from neighbours
     moving at ``v`` (k, 2): a = 2 dp, b = a . v_j - g2 h with h = |dp|^2 - d2 (d2 = d_min^2,
@@ -171,7 +180,7 @@ class SafetyFilter:
             need_rows, near_rows = self._screen_arrays(p, trig, u, nb, obs, sensed, has_obs)
         # the exact obstacle test of the members the screen leaves:
         # n . v_i >= n . v_o - gamma_o (c - d_safe)
-        ob_rows: dict[int, tuple[Array, Array]] = {}
+        ob_rows: dict[int, list[tuple[float, float, float]]] = {}
         if near_rows:
             hit = self._obstacle_rows(near_rows, p, trig, u, obs, sensed, ob_rows)
             need_rows.update(i for i, h in zip(near_rows, hit, strict=True) if h)
@@ -183,37 +192,40 @@ class SafetyFilter:
         if not need_rows:
             return status
         # one small QP per member that needs it, from its own rows only (nb.row is sorted:
-        # a member's pairs are one slice)
-        cut = np.searchsorted(nb.row, np.arange(n + 1)).tolist() if nb.row.size else None
+        # a member's pairs are one slice), built in Python floats with the arithmetic of
+        # _pair_constraints and of the rotation, operation by operation (numpy's elementwise
+        # float64 operations are Python's): a dozen numpy calls on rows of two cost more
+        # than the arithmetic
         d2, g2 = P.d_min_m * P.d_min_m, 0.5 * P.gamma
+        row = nb.row.tolist() if nb.row.size else []
+        nbp = nbv = None
+        pl, tl = p.tolist(), trig.tolist()
         for i in sorted(need_rows):
-            rows_a: list[Array] = []
-            rows_b: list[Array] = []
-            n_pairs = 0
-            if cut is not None and cut[i + 1] > cut[i]:
-                lo, hi = cut[i], cut[i + 1]
-                pa, pb = _pair_constraints(p[i] - nb.p[lo:hi], nb.v[lo:hi], d2, g2)
-                rows_a.append(pa)
-                rows_b.append(pb)
-                n_pairs = hi - lo
-            o = ob_rows.get(i)
-            if o is not None:
-                rows_a.append(o[0])
-                rows_b.append(o[1])
-            A_w = np.concatenate(rows_a)
-            bb = np.concatenate(rows_b)
-            ci, si = float(trig[i, 0]), float(trig[i, 1])
-            A = np.empty_like(A_w)  # (R(psi)^T a): the constraint on the body-frame command
-            A[:, 0] = ci * A_w[:, 0] + si * A_w[:, 1]
-            A[:, 1] = -si * A_w[:, 0] + ci * A_w[:, 1]
-            x, st = self._solve(u[i, :2].copy(), A, bb, n_pairs)
+            rows: list[tuple[float, float, float]] = []
+            lo, hi = bisect_left(row, i), bisect_right(row, i)
+            if hi > lo:
+                if nbp is None:
+                    nbp, nbv = nb.p.tolist(), nb.v.tolist()
+                px, py = pl[i]
+                for (qx, qy), (wx, wy) in zip(nbp[lo:hi], nbv[lo:hi], strict=True):
+                    dx, dy = px - qx, py - qy
+                    h = dx * dx + dy * dy - d2
+                    ax, ay = 2.0 * dx, 2.0 * dy
+                    rows.append((ax, ay, ax * wx + ay * wy - g2 * h))
+            rows += ob_rows.get(i, ())
+            ci, si = tl[i]
+            # (R(psi)^T a): the constraint on the body-frame command
+            A = np.array([(ci * a0 + si * a1, -si * a0 + ci * a1) for a0, a1, _ in rows])
+            bb = np.array([r[2] for r in rows])
+            x, st = self._solve(u[i, :2].copy(), A, bb, hi - lo)
             u[i, 0], u[i, 1] = x
             status[i] = st
         return status
 
     def _obstacle_rows(self, rows: list[int], p: Array, trig: Array, u: Array, obs: ObstacleSet,
-                       sensed: np.ndarray | None, out: dict[int, tuple[Array, Array]]) -> list[bool]:
-        """The obstacle constraints (world-frame a, b) of members ``rows`` into ``out``, and
+                       sensed: np.ndarray | None, out: dict[int, list[tuple[float, float, float]]]
+                       ) -> list[bool]:
+        """The obstacle constraints (world-frame a0, a1, b) of members ``rows`` into ``out``, and
         whether the law's command breaks one. A member's QP gets the constraints of every
         obstacle it senses but those no command in the box can break (gamma_o (c - d_safe)
         above the fastest closing speed, box and obstacle): which those are depends on
@@ -232,7 +244,7 @@ class SafetyFilter:
         viol &= keep
         for j, i in enumerate(rows):
             k = keep[j]
-            out[i] = (g[j][k], ob[j][k])
+            out[i] = [(a0, a1, bj) for (a0, a1), bj in zip(g[j][k].tolist(), ob[j][k].tolist(), strict=True)]
         return viol.any(axis=1).tolist()
 
     def _screen_arrays(self, p: Array, trig: Array, u: Array, nb: Neighbors, obs: ObstacleSet,
@@ -314,15 +326,16 @@ class SafetyFilter:
         they pass each other)."""
         x, st = self._qp(u_nom, A, b)
         if n_pairs and st == FILTERED:
-            slack = A[:n_pairs] @ np.array(x) - b[:n_pairs]
-            j = int(np.argmin(slack))
-            lost = float(np.hypot(x[0] - u_nom[0], x[1] - u_nom[1]))
-            if slack[j] <= DEADLOCK_SLACK * max(1.0, abs(float(b[j]))) and lost > DEADLOCK_MPS:
-                nrm = A[j] / float(np.hypot(A[j, 0], A[j, 1]))
-                # the normal (pointing away from the neighbour, against the approach)
-                # turned counter-clockwise: the approach direction's right
-                tangent = np.array([-nrm[1], nrm[0]])
-                x, st = self._qp(u_nom + lost * tangent, A, b, count=False)
+            slack = (A[:n_pairs] @ np.array(x) - b[:n_pairs]).tolist()
+            j = _argmin(slack)
+            if slack[j] <= DEADLOCK_SLACK * max(1.0, abs(float(b[j]))):
+                lost = float(np.hypot(x[0] - u_nom[0], x[1] - u_nom[1]))
+                if lost > DEADLOCK_MPS:
+                    nrm = A[j] / float(np.hypot(A[j, 0], A[j, 1]))
+                    # the normal (pointing away from the neighbour, against the approach)
+                    # turned counter-clockwise: the approach direction's right
+                    tangent = np.array([-nrm[1], nrm[0]])
+                    x, st = self._qp(u_nom + lost * tangent, A, b, count=False)
         return x, st
 
     def _constraints(self, A: Array) -> sparse.csc_matrix:
@@ -343,10 +356,6 @@ class SafetyFilter:
         g.data[m + 2:2 * m + 2] = -A[:, 1]
         return g
 
-    def _in_box(self, x: Array) -> bool:
-        lo, hi = self.lo, self.hi
-        return bool(lo[0] <= x[0] <= hi[0] and lo[1] <= x[1] <= hi[1])
-
     def _one_constraint(self, u_nom: Array, A: Array, b: Array) -> tuple[float, float] | None:
         """The QP's optimum when it is the projection of ``u_nom`` onto the half-plane of
         one violated constraint, ``u_nom + (b_j - a_j . u_nom) a_j / |a_j|^2`` (the closed
@@ -355,22 +364,32 @@ class SafetyFilter:
         and inside the smaller one); ``u_nom`` itself if it meets them all (the screen of
         :meth:`apply`, in world coordinates, can differ from this test in the last bit).
         None otherwise: Clarabel solves it."""
-        viol = b - A @ u_nom
-        if not np.any(viol > 0.0) and self._in_box(u_nom):
-            return float(u_nom[0]), float(u_nom[1])  # feasible: the optimum is the law's own
-        for j in np.flatnonzero(viol > 0.0).tolist():
-            a = A[j]
-            aa = float(a[0] * a[0] + a[1] * a[1])
+        # numpy's A @ x (BLAS, with fused multiply-adds) is kept where it decides; the
+        # rest in Python floats, with numpy's elementwise arithmetic
+        viol = (b - A @ u_nom).tolist()
+        u0, u1 = u_nom.tolist()
+        (lo0, lo1), (hi0, hi1) = self.params.lo, self.params.hi
+        if not any(v > 0.0 for v in viol) and lo0 <= u0 <= hi0 and lo1 <= u1 <= hi1:
+            return u0, u1  # feasible: the optimum is the law's own
+        rows = bl = None
+        for j, vj in enumerate(viol):
+            if not vj > 0.0:
+                continue
+            if rows is None:
+                rows, bl = A.tolist(), b.tolist()
+            a0, a1 = rows[j]
+            aa = a0 * a0 + a1 * a1
             if aa <= 0.0:
                 continue
-            scale = float(viol[j]) / aa
+            scale = vj / aa
             if not math.isfinite(scale):  # absurd inputs (a fuzzer's): Clarabel judges them
                 continue
-            x = u_nom + scale * a
-            if not self._in_box(x):
+            x0, x1 = u0 + scale * a0, u1 + scale * a1
+            if not (lo0 <= x0 <= hi0 and lo1 <= x1 <= hi1):
                 continue
-            if np.all(A @ x - b >= -ONE_CONSTRAINT_TOL * (1.0 + np.abs(b))):
-                return float(x[0]), float(x[1])
+            ax = (A @ np.array([x0, x1])).tolist()
+            if all(r - bk >= -ONE_CONSTRAINT_TOL * (1.0 + abs(bk)) for r, bk in zip(ax, bl, strict=True)):
+                return x0, x1
         return None
 
     def _polish(self, u_nom: Array, A: Array, b: Array, x_ip: list[float]) -> np.ndarray:
