@@ -27,7 +27,7 @@ from swarm.core.agent.safety import (
     SafetyParams,
 )
 from swarm.core.config import load_scenario
-from swarm.core.obstacles import ObstacleSet
+from swarm.core.obstacles import ObstacleSet, clearance_gradient_at
 from swarm.engines.inproc import run_inprocess
 from swarm.output.rundir import write_timeseries
 from world.neighbors import NeighborSensor
@@ -151,6 +151,34 @@ def grid(lo: float, hi: float, step: float) -> st.SearchStrategy[float]:
     return st.integers(round(lo / step), round(hi / step)).map(lambda k: k * step)
 
 
+# the kinks and ties of the shapes below: centres, corners, sides, diagonals of the square
+KINKS = [(2.0, -1.0), (5.0, -1.0), (0.0, 0.0), (0.5, 0.0), (-4.0, 5.0), (1.0, 1.0), (-1.0, -1.0), (3.0, 3.0),
+         (3.0, -1.0), (1.0, 3.0), (3.0, 1.0), (1.5, 1.5), (0.5, 0.5), (1.5, 0.5), (2.0, 2.0), (4.0, 4.0)]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(st.sampled_from(KINKS), st.tuples(grid(-12, 12, 0.25), grid(-12, 12, 0.25))),
+                min_size=1, max_size=6),
+       st.sampled_from([0.0, 0.7, math.pi / 2, -2.1]))
+def test_clearance_gradient_at_is_the_arrays_bit_for_bit(pts: list[tuple[float, float]], angle: float) -> None:
+    """The exact obstacle test of a few members in Python floats: ``clearance_gradient_at``
+    gives ``clearance_gradient``'s clearance and gradient bit for bit, for points on a grid
+    and at the kinks and ties (KINKS: on the sides, at the corners and the centres)."""
+    obs = ObstacleSet.from_dicts([
+        {"shape": "circle", "center": [2.0, -1.0], "radius_m": 3.0},
+        {"shape": "rect", "center": [-4.0, 5.0], "size": [6.0, 2.0], "angle_rad": angle},
+        {"shape": "rect", "center": [1.0, 1.0], "size": [4.0, 4.0], "angle_rad": 0.0},
+        {"shape": "circle", "center": [0.0, 0.0], "radius_m": 0.5}])
+    p = np.array(pts, dtype=float)
+    cl, g = obs.clearance_gradient(p)
+    items = obs.gradient_items
+    assert items is not None
+    for k, (px, py) in enumerate(pts):
+        for m, item in enumerate(items):
+            assert clearance_gradient_at(item, px, py) == (cl[k, m], g[k, m, 0], g[k, m, 1])
+    assert ObstacleSet.from_dicts(SHAPES).gradient_items is None  # a polygon: on arrays
+
+
 @settings(max_examples=300, deadline=None)
 @example((-2.0, 4.25), [(-0.05, -0.1, -0.3)])  # flat along the box edge: Clarabel alone was 1.3e-4 off
 @given(st.tuples(grid(-6, 10, 0.25), grid(-6, 6, 0.25)),
@@ -207,9 +235,10 @@ def test_infeasible_box_falls_back_and_counts() -> None:
     assert cmd[0] == pytest.approx(-3.0, abs=1e-3) and -4.0 - 1e-9 <= cmd[1] <= 4.0 + 1e-9
 
 
-def _random_case(n: int, seed: int, with_obs: bool, all_sense: bool) -> tuple[Any, ...]:
+def _random_case(n: int, seed: int, with_obs: bool, all_sense: bool,
+                 shapes: list[dict[str, Any]] = SHAPES) -> tuple[Any, ...]:
     """Members within a few metres of each other, commands and sensed velocities, and
-    (with_obs) the three shapes of SHAPES moving among them, sensed by a random mask."""
+    (with_obs) ``shapes`` (the three of SHAPES) moving among them, sensed by a random mask."""
     rng = np.random.default_rng(seed)
     p = rng.uniform(-6, 6, (n, 2)) * math.sqrt(n / 4)
     psi = rng.uniform(-math.pi, math.pi, n)
@@ -218,22 +247,26 @@ def _random_case(n: int, seed: int, with_obs: bool, all_sense: bool) -> tuple[An
     obs, sensed = NO_OBS, None
     if with_obs:
         obs = ObstacleSet.from_dicts([dict(d, center=(np.array(d["center"]) * 0.6).tolist(),
-                                           velocity_mps=rng.uniform(-2, 2, 2).tolist()) for d in SHAPES])
+                                           velocity_mps=rng.uniform(-2, 2, 2).tolist()) for d in shapes])
         if not all_sense:
             sensed = rng.random((n, obs.m)) < 0.7
     return p, psi, u, v, obs, sensed
 
 
-@settings(max_examples=40, deadline=None)
+SHAPE_SETS = [SHAPES, SHAPES[:2], SHAPES[1:2]]  # with a polygon (its exact test on arrays), without
+
+
+@settings(max_examples=60, deadline=None)
 @given(n=st.integers(2, 80), seed=st.integers(0, 2**31 - 1), with_obs=st.booleans(),
-       all_sense=st.booleans())
+       all_sense=st.booleans(), shapes=st.sampled_from(SHAPE_SETS))
 def test_same_member_same_command_in_a_batch_of_one_and_of_all(n: int, seed: int, with_obs: bool,
-                                                                all_sense: bool) -> None:
+                                                                all_sense: bool,
+                                                                shapes: list[dict[str, Any]]) -> None:
     """A member gets the same command, bit for bit, filtered in a batch of one (the
-    runtime's agents: the screen in Python floats) as in a batch of all (the in-process
-    engine: on arrays above SCALAR_ROWS rows), among random neighbours and obstacles of
-    every shape, moving, with random sensed masks."""
-    p, psi, u, v, obs, sensed = _random_case(n, seed, with_obs, all_sense)
+    runtime's agents: the screen and the exact obstacle test in Python floats) as in a
+    batch of all (the in-process engine: on arrays above SCALAR_ROWS rows), among random
+    neighbours and obstacles of every shape, moving, with random sensed masks."""
+    p, psi, u, v, obs, sensed = _random_case(n, seed, with_obs, all_sense, shapes)
     i, j = NeighborSensor(n, 5.0).sense(p)
     all_u = u.copy()
     status = SafetyFilter(n, P).apply(p, psi, all_u, Neighbors(i, p[j], v[j]), obs, sensed)
@@ -245,6 +278,25 @@ def test_same_member_same_command_in_a_batch_of_one_and_of_all(n: int, seed: int
                                        None if sensed is None else sensed[r:r + 1])
         assert one_u[0].tolist() == all_u[r].tolist()
         assert one[0] == status[r]
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 12), seed=st.integers(0, 2**31 - 1), all_sense=st.booleans(),
+       shapes=st.sampled_from(SHAPE_SETS))
+def test_python_float_paths_equal_the_arrays(n: int, seed: int, all_sense: bool,
+                                             shapes: list[dict[str, Any]]) -> None:
+    """The same small batch (its screen, exact obstacle test and QPs in Python floats)
+    filtered with every part on arrays (SCALAR_ROWS = 0): the same commands and statuses,
+    bit for bit."""
+    p, psi, u, v, obs, sensed = _random_case(n, seed, True, all_sense, shapes)
+    i, j = NeighborSensor(n, 5.0).sense(p)
+    nb = Neighbors(i, p[j], v[j])
+    floats_u, arrays_u = u.copy(), u.copy()
+    st_floats = SafetyFilter(n, P).apply(p, psi, floats_u, nb, obs, sensed)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(safety_mod, "SCALAR_ROWS", 0)
+        st_arrays = SafetyFilter(n, P).apply(p, psi, arrays_u, nb, obs, sensed)
+    assert floats_u.tolist() == arrays_u.tolist() and st_floats.tolist() == st_arrays.tolist()
 
 
 @pytest.mark.parametrize("with_obs", [False, True])

@@ -37,6 +37,10 @@ from swarm.core.geometry import Array
 _ZERO = np.array(0.0)  # numpy mixes 0-d arrays with arrays faster than Python floats
 _ONE = np.array(1.0)
 CIRCLE, RECT, POLYGON = 0, 1, 2
+# beyond this (m), a point's or an obstacle's coordinates leave clearance_gradient_at (Python
+# floats) for the arrays: below it no term overflows, so none is NaN, where Python's min and
+# max would order differently from numpy's
+SCALAR_COORD_M = 1e12
 SHAPES = ("circle", "rect", "polygon")
 MAX_VERTICES = 64  # a polygon has at most this many vertices (config and wire)
 MAX_PATH_POINTS = 1024  # a path has at most this many points (config and wire)
@@ -185,6 +189,26 @@ class ObstacleSet:
         return out
 
     @cached_property
+    def gradient_items(self) -> list[tuple[float, ...]] | None:
+        """Per obstacle, what :func:`clearance_gradient_at` needs, in Python floats taken
+        from the arrays :meth:`clearance_gradient` computes with (so the same bits): (kind,
+        centre x, y, radius) for a circle, (kind, centre x, y, half sizes, then the cos,
+        sin and -sin of the angle) for a rect. None if there is a polygon (its edges stay
+        on arrays) or a number beyond :data:`SCALAR_COORD_M`."""
+        g = self._shapes
+        if g.poly.size:
+            return None
+        out: list[tuple[float, ...]] = [()] * self.m
+        for k, m in enumerate(g.circ.tolist()):
+            out[m] = (float(CIRCLE), *g.c_center[k].tolist(), float(g.c_radius[k]))
+        for k, m in enumerate(g.rect.tolist()):
+            (c, ms), (s, _) = g.r_ax[k].tolist(), g.r_ay[k].tolist()
+            out[m] = (float(RECT), *g.r_center[k].tolist(), *g.r_half[k].tolist(), c, s, ms)
+        if not all(abs(v) <= SCALAR_COORD_M for item in out for v in item):
+            return None
+        return out
+
+    @cached_property
     def _shapes(self) -> _Shapes:
         return _Shapes(self)
 
@@ -289,6 +313,32 @@ def clearance_lower_bound(item: tuple[int, float, float, float, float, float, fl
     if kind == RECT:
         return max(abs(c * dx + s * dy) - a, abs(c * dy - s * dx) - b) - margin
     return math.hypot(dx, dy) - a - margin
+
+
+def clearance_gradient_at(item: tuple[float, ...], px: float, py: float) -> tuple[float, float, float]:
+    """:meth:`ObstacleSet.clearance_gradient` of one point (px, py) and one circle or rect
+    (:attr:`ObstacleSet.gradient_items`) in Python floats: (clearance, gradient x, y), bit
+    for bit the arrays' (the same operations in the same order; the hypotenuse is numpy's,
+    which differs from ``math.hypot`` in the last bit). For |px|, |py| up to
+    :data:`SCALAR_COORD_M`."""
+    dx, dy = px - item[1], py - item[2]
+    if item[0] == CIRCLE:
+        r = float(np.hypot(dx, dy))
+        if r == 0.0:  # the centre: any direction is the gradient; +x
+            return r - item[3], 1.0, 0.0
+        return r - item[3], dx / r, dy / r
+    _, _, _, hx, hy, c, s, ms = item
+    lx, ly = dx * c + dy * s, dx * ms + dy * c  # box-frame coordinates
+    ex, ey = abs(lx) - hx, abs(ly) - hy
+    ox, oy = max(ex, 0.0), max(ey, 0.0)
+    outside = float(np.hypot(ox, oy))
+    cl = outside + min(max(ex, ey), 0.0)
+    if outside > 0.0:  # the unit vector from the nearest boundary point
+        gx, gy = ox / outside, oy / outside
+    else:  # inside: the normal of the nearest side (x if tied)
+        gx, gy = (1.0, 0.0) if ex >= ey else (0.0, 1.0)
+    gx, gy = math.copysign(gx, lx), math.copysign(gy, ly)
+    return cl, gx * c + gy * ms, gx * s + gy * c
 
 
 def _pad(v: Array, n: int) -> Array:

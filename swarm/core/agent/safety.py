@@ -46,7 +46,7 @@ import numpy as np
 
 from swarm.core.config import Scenario
 from swarm.core.geometry import Array
-from swarm.core.obstacles import ObstacleSet, clearance_lower_bound
+from swarm.core.obstacles import SCALAR_COORD_M, ObstacleSet, clearance_gradient_at, clearance_lower_bound
 
 NOMINAL, FILTERED, FALLBACK = 0, 1, 2  # what the filter did to a member's command
 SLACK_WEIGHT = 1e3  # weight of the constraints' squared violation in the fallback QP
@@ -148,6 +148,8 @@ class SafetyFilter:
         self._settings = clarabel.DefaultSettings()
         self._settings.verbose = False
         self._g: dict[int, sparse.csc_matrix] = {}  # m -> the QP's constraint matrix (pattern fixed)
+        self._keep_for: ObstacleSet | None = None  # the obstacle set _keep_thr is of
+        self._keep_thr = np.zeros(0)  # (M,) an obstacle row above this margin cannot bind, m/s
 
     def apply(self, p: Array, psi: Array, u: Array, nb: Neighbors, obs: ObstacleSet,
               sensed: np.ndarray | None, heading_trig: Array | None = None) -> np.ndarray:
@@ -229,16 +231,33 @@ class SafetyFilter:
         whether the law's command breaks one. A member's QP gets the constraints of every
         obstacle it senses but those no command in the box can break (gamma_o (c - d_safe)
         above the fastest closing speed, box and obstacle): which those are depends on
-        the member alone, not on which screen let it through."""
+        the member alone, not on which screen let it through.
+
+        Up to :data:`SCALAR_ROWS` (member, obstacle) rows of circles and rects, in Python
+        floats (:func:`clearance_gradient_at`, the arrays' arithmetic operation by
+        operation: the same rows and decisions); on arrays otherwise."""
         P = self.params
+        vo = obs.velocity
+        if self._keep_for is not obs:  # whether a constraint can bind: per obstacle set
+            thr = self._box_speed + np.hypot(vo[:, 0], vo[:, 1]) * (1.0 + SCREEN_REL) + SCREEN_ABS
+            self._keep_thr, self._keep_for = thr, obs
+        items = obs.gradient_items if len(rows) * obs.m <= SCALAR_ROWS else None
+        if items is not None:
+            if self.n <= SCALAR_ROWS:  # whole small arrays convert faster than rows picked out
+                lists = [a.tolist() for a in (p, trig, u)] + ([] if sensed is None else [sensed.tolist()])
+                pr, tr, ur, *sr = ([x[i] for i in rows] for x in lists)
+            else:
+                r = np.array(rows)
+                pr, tr, ur, *sr = (a[r].tolist() for a in (p, trig, u) + (() if sensed is None else (sensed,)))
+            if all(abs(px) <= SCALAR_COORD_M and abs(py) <= SCALAR_COORD_M for px, py in pr):
+                return self._obstacle_rows_scalar(rows, pr, tr, ur, obs, items, sr[0] if sr else None, out)
         r = np.array(rows)
         cl, g = obs.clearance_gradient(p[r])
-        vo = obs.velocity
         margin = P.gamma_obstacle * (cl - P.d_safe_m)
         ob = g[..., 0] * vo[:, 0] + g[..., 1] * vo[:, 1] - margin
         vw = _world_velocity(trig[r], u[r])
         viol = g[..., 0] * vw[:, 0, None] + g[..., 1] * vw[:, 1, None] < ob
-        keep = margin < self._box_speed + np.hypot(vo[:, 0], vo[:, 1]) * (1.0 + SCREEN_REL) + SCREEN_ABS
+        keep = margin < self._keep_thr
         if sensed is not None:
             keep &= sensed[r]
         viol &= keep
@@ -246,6 +265,37 @@ class SafetyFilter:
             k = keep[j]
             out[i] = [(a0, a1, bj) for (a0, a1), bj in zip(g[j][k].tolist(), ob[j][k].tolist(), strict=True)]
         return viol.any(axis=1).tolist()
+
+    def _obstacle_rows_scalar(self, rows: list[int], pr: list[list[float]], tr: list[list[float]],
+                              ur: list[list[float]], obs: ObstacleSet, items: list[tuple[float, ...]],
+                              sr: list[list[bool]] | None, out: dict[int, list[tuple[float, float, float]]]
+                              ) -> list[bool]:
+        """:meth:`_obstacle_rows` in Python floats (``pr``, ``tr``, ``ur``, ``sr``: the
+        rows' positions, cos and sin, commands and sensed masks)."""
+        gam, d_safe = self.params.gamma_obstacle, self.params.d_safe_m
+        vo = obs.velocity.tolist()
+        thr = self._keep_thr.tolist()
+        hits = []
+        for j, i in enumerate(rows):
+            px, py = pr[j]
+            ci, si = tr[j]
+            u0, u1 = ur[j][0], ur[j][1]
+            vx, vy = ci * u0 - si * u1, si * u0 + ci * u1  # _world_velocity
+            kept: list[tuple[float, float, float]] = []
+            hit = False
+            for m, item in enumerate(items):
+                if sr is not None and not sr[j][m]:
+                    continue
+                cl, gx, gy = clearance_gradient_at(item, px, py)
+                margin = gam * (cl - d_safe)
+                if not margin < thr[m]:
+                    continue
+                ob = gx * vo[m][0] + gy * vo[m][1] - margin
+                kept.append((gx, gy, ob))
+                hit = hit or gx * vx + gy * vy < ob
+            out[i] = kept
+            hits.append(hit)
+        return hits
 
     def _screen_arrays(self, p: Array, trig: Array, u: Array, nb: Neighbors, obs: ObstacleSet,
                        sensed: np.ndarray | None, has_obs: bool) -> tuple[set[int], list[int]]:
@@ -298,10 +348,9 @@ class SafetyFilter:
             return need, []
         gam, d_safe = P.gamma_obstacle, P.d_safe_m
         items = obs.screen_items
-        rows = range(n) if sensed is None else np.flatnonzero(sensed.any(axis=1)).tolist()
         sl = None if sensed is None else sensed.tolist()
         near: list[int] = []
-        for i in rows:
+        for i in range(n):
             px, py = pl[i]
             vx, vy = vw[i]
             for m, item in enumerate(items):
