@@ -30,10 +30,17 @@ class NeighborSensor:
         self._built_at: Array | None = None
         self._cand = np.zeros((0, 2), dtype=np.int64)
         self.rebuilds = 0
-        self._last: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        # the last tick's candidates, which of them were within range (bytes) and the pairs
+        self._last: tuple[np.ndarray, bytes, np.ndarray, np.ndarray] | None = None
         if n < SMALL_N:
             iu = np.triu_indices(n, 1)
             self._cand = np.stack(iu, -1).astype(np.int64)
+        self._set_columns()
+
+    def _set_columns(self) -> None:
+        """The candidates' two columns, contiguous: ``take`` with them costs a third of
+        indexing with a column of ``_cand`` (at 7 UAVs, 21 pairs)."""
+        self._c0, self._c1 = self._cand[:, 0].copy(), self._cand[:, 1].copy()
 
     def _candidates(self, p: Array) -> np.ndarray:
         if self.n < SMALL_N:
@@ -47,6 +54,7 @@ class NeighborSensor:
         from scipy.spatial import cKDTree  # imported here: only with the filter on, above SMALL_N
 
         self._cand = cKDTree(p).query_pairs(self.range_m + self.skin_m, output_type="ndarray")
+        self._set_columns()
         self._built_at = p.copy()
         self.rebuilds += 1
         return self._cand
@@ -58,15 +66,17 @@ class NeighborSensor:
         if c.shape[0] == 0:
             e = np.zeros(0, dtype=np.int64)
             return e, e
-        d = p[c[:, 0]] - p[c[:, 1]]
-        within = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= self._r2
+        d = p.take(self._c0, 0) - p.take(self._c1, 0)
+        dd = d * d
+        within = dd[:, 0] + dd[:, 1] <= self._r2
+        key = within.tobytes()
         last = self._last
-        if last is not None and last[0] is c and np.array_equal(last[1], within):
+        if last is not None and last[0] is c and last[1] == key:
             return last[2], last[3]  # the same pairs as last tick (a formation in flight)
         near = c[within]
         i = np.concatenate([near[:, 0], near[:, 1]])
         j = np.concatenate([near[:, 1], near[:, 0]])
         order = np.lexsort((j, i))
         i, j = i[order], j[order]
-        self._last = (c, within, i, j)
+        self._last = (c, key, i, j)
         return i, j

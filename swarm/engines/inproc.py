@@ -69,7 +69,7 @@ def run_inprocess(s: Scenario, *, record: bool = True,
         nb = sim.sense_neighbors()
         if nb is not None:  # the safety filter's input: the UAVs each one senses
             i, j = nb
-            batch.on_neighbors(Neighbors(i, sim.p[j], sim.v[j]))
+            batch.on_neighbors(Neighbors(i, sim.p.take(j, 0), sim.v.take(j, 0)))
         bus.deliver(batch, t, alive)
         out = batch.step(now=t)
         bus.publish(k, t, sim.p, sim.psi, out, alive, trig)
