@@ -299,6 +299,29 @@ def test_python_float_paths_equal_the_arrays(n: int, seed: int, all_sense: bool,
     assert floats_u.tolist() == arrays_u.tolist() and st_floats.tolist() == st_arrays.tolist()
 
 
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 10), seed=st.integers(0, 2**31 - 1), shapes=st.sampled_from(SHAPE_SETS),
+       step=st.sampled_from([0.05, 0.5, 3.0]))
+def test_a_filter_across_ticks_equals_a_fresh_one(n: int, seed: int, shapes: list[dict[str, Any]],
+                                                  step: float) -> None:
+    """Twenty ticks of members moving about the same obstacle set (random steps, some
+    jumps of 20 m): one filter kept across the ticks (which skips the obstacle screen of
+    the members it found far, while they stay far) filters as a fresh filter each tick."""
+    p, psi, u, v, obs, sensed = _random_case(n, seed, True, False, shapes)
+    rng = np.random.default_rng(seed)
+    p = p * 2.0
+    kept = SafetyFilter(n, P)
+    for _ in range(20):
+        p = p + rng.normal(0.0, step, p.shape) + (rng.random((n, 1)) < 0.05) * rng.uniform(-20, 20, (n, 2))
+        u = u + rng.normal(0.0, 0.5, u.shape)
+        i, j = NeighborSensor(n, 5.0).sense(p)
+        nb = Neighbors(i, p[j], v[j])
+        u_kept, u_fresh = u.copy(), u.copy()
+        st_kept = kept.apply(p, psi, u_kept, nb, obs, sensed)
+        st_fresh = SafetyFilter(n, P).apply(p, psi, u_fresh, nb, obs, sensed)
+        assert u_kept.tolist() == u_fresh.tolist() and st_kept.tolist() == st_fresh.tolist()
+
+
 @pytest.mark.parametrize("with_obs", [False, True])
 def test_random_cases_constrain_many_members(with_obs: bool) -> None:
     """The cases of the test above are not between unfiltered commands: at 80 members (the

@@ -40,7 +40,7 @@ from __future__ import annotations
 import math
 from bisect import bisect_left, bisect_right
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -54,6 +54,9 @@ DEADLOCK_SLACK = 1e-6  # a pair constraint within this (relative) of its bound b
 ONE_CONSTRAINT_TOL = 1e-9  # the closed form's point meets the other constraints within this (relative)
 POLISH_NEAR = 1e-3  # an interior-point answer within this (relative) of a constraint's line: it may bind
 DEADLOCK_MPS = 0.1  # the filter took more than this speed away: turn right (see _solve)
+# Python's a0 x0 + a1 x1 - b differs from numpy's A @ x - b (BLAS: fused multiply-adds) by
+# less than this, relative to |a0 x0| + |a1 x1| + |b| (a few units of 2^-53 at most)
+ROUND_REL = 1e-13
 SCALAR_ROWS = 96  # up to this many members, pairs and (member, obstacle) rows, the screen runs in Python floats
 # margins of the obstacle screen (relative, and m/s), far above the rounding of its terms
 SCREEN_REL, SCREEN_ABS = 1e-6, 1e-9
@@ -112,12 +115,53 @@ def _world_velocity(trig: Array, u: Array) -> Array:
     return vw
 
 
+class _Lists(NamedTuple):
+    """A small batch's inputs as Python lists (one conversion a tick, :meth:`SafetyFilter.apply`)."""
+
+    p: list[list[float]]
+    trig: list[list[float]]
+    u: list[list[float]]
+    sensed: list[list[bool]] | None
+    row: list[int]
+    nbp: list[list[float]]
+    nbv: list[list[float]]
+
+
 def _argmin(xs: list[float]) -> int:
     """``np.argmin`` of a list: the first minimum, or the first NaN if there is one."""
     for k, x in enumerate(xs):
         if x != x:
             return k
     return xs.index(min(xs))
+
+
+def _meets(rows: Any, bl: list[float], x0: float, x1: float) -> bool | None:
+    """Whether a . x - b >= -ONE_CONSTRAINT_TOL (1 + |b|) for every row (a, b) at x, as
+    numpy's A @ x - b says, judged in Python floats: True or False where the rounding
+    (ROUND_REL) cannot change it, None where it might (or a term is not finite)."""
+    out: bool | None = True
+    for (a0, a1), bk in zip(rows, bl, strict=True):
+        t0, t1 = a0 * x0, a1 * x1
+        r, lim = t0 + t1 - bk, -ONE_CONSTRAINT_TOL * (1.0 + abs(bk))
+        e = ROUND_REL * (abs(t0) + abs(t1) + abs(bk))
+        if r - e >= lim:
+            continue
+        if r + e < lim:
+            return False
+        out = None
+    return out
+
+
+def _pairs_clear(ab: tuple[Any, list[float]], n_pairs: int, x: tuple[float, float]) -> bool:
+    """Whether each of the first ``n_pairs`` rows' slack a . x - b at x exceeds
+    DEADLOCK_SLACK max(1, |b|) by more than the rounding (ROUND_REL): then none binds, in
+    numpy's arithmetic too."""
+    x0, x1 = x
+    for (a0, a1), bk in zip(ab[0][:n_pairs], ab[1][:n_pairs], strict=True):
+        t0, t1 = a0 * x0, a1 * x1
+        if not t0 + t1 - bk - ROUND_REL * (abs(t0) + abs(t1) + abs(bk)) > DEADLOCK_SLACK * max(1.0, abs(bk)):
+            return False
+    return True
 
 
 def _pair_constraints(dp: Array, v: Array, d2: float, g2: float) -> tuple[Array, Array]:
@@ -149,6 +193,11 @@ class SafetyFilter:
         self._settings.verbose = False
         self._g: dict[int, sparse.csc_matrix] = {}  # m -> the QP's constraint matrix (pattern fixed)
         self._keep_for: ObstacleSet | None = None  # the obstacle set _keep_thr is of
+        # per member, where the scalar screen last found it far from every obstacle of the
+        # set _far_for, and a lower bound of its clearance there (m); None: not far
+        self._far_for: ObstacleSet | None = None
+        self._far: list[tuple[float, float, float] | None] = []
+        self._vo_max = 0.0  # the fastest obstacle of _far_for, m/s
         self._keep_thr = np.zeros(0)  # (M,) an obstacle row above this margin cannot bind, m/s
 
     def apply(self, p: Array, psi: Array, u: Array, nb: Neighbors, obs: ObstacleSet,
@@ -176,21 +225,22 @@ class SafetyFilter:
         else:
             trig = heading_trig
         has_obs = obs.m > 0 and (sensed is None or bool(np.count_nonzero(sensed)))
+        lists: _Lists | None = None
         if n + nb.row.size + (n * obs.m if has_obs else 0) <= SCALAR_ROWS:
-            need_rows, near_rows = self._screen_scalar(p, trig, u, nb, obs, sensed, has_obs)
+            need_rows, near_rows, lists = self._screen_scalar(p, trig, u, nb, obs, sensed, has_obs)
         else:
             need_rows, near_rows = self._screen_arrays(p, trig, u, nb, obs, sensed, has_obs)
         # the exact obstacle test of the members the screen leaves:
         # n . v_i >= n . v_o - gamma_o (c - d_safe)
         ob_rows: dict[int, list[tuple[float, float, float]]] = {}
         if near_rows:
-            hit = self._obstacle_rows(near_rows, p, trig, u, obs, sensed, ob_rows)
+            hit = self._obstacle_rows(near_rows, p, trig, u, obs, sensed, ob_rows, lists)
             need_rows.update(i for i, h in zip(near_rows, hit, strict=True) if h)
         if has_obs and need_rows:  # a member that needs a QP for its pairs alone
             rest = sorted(i for i in need_rows if i not in ob_rows
                           and (sensed is None or sensed[i].any()))
             if rest:
-                self._obstacle_rows(rest, p, trig, u, obs, sensed, ob_rows)
+                self._obstacle_rows(rest, p, trig, u, obs, sensed, ob_rows, lists)
         if not need_rows:
             return status
         # one small QP per member that needs it, from its own rows only (nb.row is sorted:
@@ -198,35 +248,37 @@ class SafetyFilter:
         # _pair_constraints and of the rotation, operation by operation (numpy's elementwise
         # float64 operations are Python's): a dozen numpy calls on rows of two cost more
         # than the arithmetic
+        # (large batches: each member's rows converted alone)
         d2, g2 = P.d_min_m * P.d_min_m, 0.5 * P.gamma
-        row = nb.row.tolist() if nb.row.size else []
-        nbp = nbv = None
-        pl, tl = p.tolist(), trig.tolist()
+        cut = None if lists is not None else np.searchsorted(nb.row, np.arange(n + 1)).tolist()
         for i in sorted(need_rows):
             rows: list[tuple[float, float, float]] = []
-            lo, hi = bisect_left(row, i), bisect_right(row, i)
+            if lists is not None:
+                lo, hi = bisect_left(lists.row, i), bisect_right(lists.row, i)
+                (px, py), (ci, si) = lists.p[i], lists.trig[i]
+                pairs = zip(lists.nbp[lo:hi], lists.nbv[lo:hi], strict=True)
+            else:
+                lo, hi = cut[i], cut[i + 1]
+                (px, py), (ci, si) = p[i].tolist(), trig[i].tolist()
+                pairs = zip(nb.p[lo:hi].tolist(), nb.v[lo:hi].tolist(), strict=True)
             if hi > lo:
-                if nbp is None:
-                    nbp, nbv = nb.p.tolist(), nb.v.tolist()
-                px, py = pl[i]
-                for (qx, qy), (wx, wy) in zip(nbp[lo:hi], nbv[lo:hi], strict=True):
+                for (qx, qy), (wx, wy) in pairs:
                     dx, dy = px - qx, py - qy
                     h = dx * dx + dy * dy - d2
                     ax, ay = 2.0 * dx, 2.0 * dy
                     rows.append((ax, ay, ax * wx + ay * wy - g2 * h))
             rows += ob_rows.get(i, ())
-            ci, si = tl[i]
             # (R(psi)^T a): the constraint on the body-frame command
-            A = np.array([(ci * a0 + si * a1, -si * a0 + ci * a1) for a0, a1, _ in rows])
-            bb = np.array([r[2] for r in rows])
-            x, st = self._solve(u[i, :2].copy(), A, bb, hi - lo)
+            ab = [(ci * a0 + si * a1, -si * a0 + ci * a1) for a0, a1, _ in rows]
+            bl = [r[2] for r in rows]
+            x, st = self._solve(u[i, :2].copy(), np.array(ab), np.array(bl), hi - lo, (ab, bl))
             u[i, 0], u[i, 1] = x
             status[i] = st
         return status
 
     def _obstacle_rows(self, rows: list[int], p: Array, trig: Array, u: Array, obs: ObstacleSet,
-                       sensed: np.ndarray | None, out: dict[int, list[tuple[float, float, float]]]
-                       ) -> list[bool]:
+                       sensed: np.ndarray | None, out: dict[int, list[tuple[float, float, float]]],
+                       lists: _Lists | None = None) -> list[bool]:
         """The obstacle constraints (world-frame a0, a1, b) of members ``rows`` into ``out``, and
         whether the law's command breaks one. A member's QP gets the constraints of every
         obstacle it senses but those no command in the box can break (gamma_o (c - d_safe)
@@ -235,7 +287,8 @@ class SafetyFilter:
 
         Up to :data:`SCALAR_ROWS` (member, obstacle) rows of circles and rects, in Python
         floats (:func:`clearance_gradient_at`, the arrays' arithmetic operation by
-        operation: the same rows and decisions); on arrays otherwise."""
+        operation: the same rows and decisions); on arrays otherwise. ``lists``: the
+        inputs as lists, if the screen made them."""
         P = self.params
         vo = obs.velocity
         if self._keep_for is not obs:  # whether a constraint can bind: per obstacle set
@@ -243,9 +296,9 @@ class SafetyFilter:
             self._keep_thr, self._keep_for = thr, obs
         items = obs.gradient_items if len(rows) * obs.m <= SCALAR_ROWS else None
         if items is not None:
-            if self.n <= SCALAR_ROWS:  # whole small arrays convert faster than rows picked out
-                lists = [a.tolist() for a in (p, trig, u)] + ([] if sensed is None else [sensed.tolist()])
-                pr, tr, ur, *sr = ([x[i] for i in rows] for x in lists)
+            if lists is not None:
+                pr, tr, ur = ([x[i] for i in rows] for x in (lists.p, lists.trig, lists.u))
+                sr = [] if lists.sensed is None else [[lists.sensed[i] for i in rows]]
             else:
                 r = np.array(rows)
                 pr, tr, ur, *sr = (a[r].tolist() for a in (p, trig, u) + (() if sensed is None else (sensed,)))
@@ -323,58 +376,87 @@ class SafetyFilter:
         return need, orows[near.any(axis=1)].tolist()
 
     def _screen_scalar(self, p: Array, trig: Array, u: Array, nb: Neighbors, obs: ObstacleSet,
-                       sensed: np.ndarray | None, has_obs: bool) -> tuple[set[int], list[int]]:
+                       sensed: np.ndarray | None, has_obs: bool) -> tuple[set[int], list[int], _Lists]:
         """:meth:`_screen_arrays` in Python floats: the pairs with its arithmetic, the
-        obstacles against a lower bound of their clearance (:func:`clearance_lower_bound`)."""
+        obstacles against a lower bound of their clearance (:func:`clearance_lower_bound`);
+        and the inputs as lists, for the exact test and the QPs.
+
+        A member the obstacle screen found far from every obstacle of the same (immutable)
+        set at (fx, fy) with clearance lower bound c0 is not screened again while
+        c0 - |p - (fx, fy)| (a lower bound of its clearance now: the clearance is
+        1-Lipschitz) stays far against its speed plus the fastest obstacle's (which bounds
+        the closing speed of every obstacle): the hex-straight members 10-30 m from the
+        rect skip the lower bound for seconds. The margins (1e-9 m relative to the
+        coordinates, SCREEN_REL and SCREEN_ABS on the speed) are far above the rounding."""
         P = self.params
         n = self.n
-        tl, ul = trig.tolist(), u.tolist()
-        vw = [(ci * ui[0] - si * ui[1], si * ui[0] + ci * ui[1]) for (ci, si), ui in zip(tl, ul, strict=True)]
+        pl, tl, ul = p.tolist(), trig.tolist(), u.tolist()
+        sl = None if sensed is None else sensed.tolist()
+        lists = _Lists(pl, tl, ul, sl, nb.row.tolist(), nb.p.tolist(), nb.v.tolist())
+        # each member's position and world-frame velocity (_world_velocity)
+        pv = [(px, py, ci * u0 - si * u1, si * u0 + ci * u1)
+              for (px, py), (ci, si), (u0, u1, _) in zip(pl, tl, ul, strict=True)]
         need: set[int] = set()
-        pl = p.tolist()
-        if nb.row.size:
+        if lists.row:
             d2, g2 = P.d_min_m * P.d_min_m, 0.5 * P.gamma
-            for i, (qx, qy), (wx, wy) in zip(nb.row.tolist(), nb.p.tolist(), nb.v.tolist(), strict=True):
-                if i in need:
-                    continue
-                px, py = pl[i]
+            for i, (qx, qy), (wx, wy) in zip(lists.row, lists.nbp, lists.nbv, strict=True):
+                px, py, vx, vy = pv[i]
                 dx, dy = px - qx, py - qy
                 h = dx * dx + dy * dy - d2
                 ax, ay = 2.0 * dx, 2.0 * dy
-                vx, vy = vw[i]
                 if ax * vx + ay * vy < ax * wx + ay * wy - g2 * h:
                     need.add(i)
         if not has_obs:
-            return need, []
+            return need, [], lists
         gam, d_safe = P.gamma_obstacle, P.d_safe_m
         items = obs.screen_items
-        sl = None if sensed is None else sensed.tolist()
+        if self._far_for is not obs:  # another obstacle set (a moving one: every tick)
+            self._far_for, self._far = obs, [None] * n
+            self._vo_max = max(math.hypot(item[7], item[8]) for item in items)
+        far, vo_max = self._far, self._vo_max
         near: list[int] = []
         for i in range(n):
-            px, py = pl[i]
-            vx, vy = vw[i]
+            px, py, vx, vy = pv[i]
+            cert = far[i]
+            if cert is not None:  # far last time: the clearance is 1-Lipschitz in p
+                fx, fy, c0 = cert
+                c_min = c0 - math.hypot(px - fx, py - fy) - 1e-9 * (1.0 + abs(px) + abs(py) + abs(fx) + abs(fy))
+                reach = (math.hypot(vx, vy) + vo_max) * (1.0 + SCREEN_REL) + SCREEN_ABS
+                if gam * (c_min - d_safe) >= reach * (1.0 + SCREEN_REL) + SCREEN_ABS:
+                    continue
+            c_low = math.inf
             for m, item in enumerate(items):
+                c_lb = clearance_lower_bound(item, px, py)
+                c_low = min(c_low, c_lb)
                 if sl is not None and not sl[i][m]:
                     continue
-                c_lb = clearance_lower_bound(item, px, py)
                 wx, wy = vx - item[7], vy - item[8]
                 reach = math.hypot(wx, wy) * (1.0 + SCREEN_REL) + SCREEN_ABS
                 if gam * (c_lb - d_safe) < reach:
                     near.append(i)
+                    far[i] = None
                     break
-        return need, near
+            else:
+                far[i] = (px, py, c_low)
+        return need, near, lists
 
-    def _solve(self, u_nom: Array, A: Array, b: Array, n_pairs: int = 0
-               ) -> tuple[tuple[float, float], int]:
+    def _solve(self, u_nom: Array, A: Array, b: Array, n_pairs: int = 0,
+               ab: tuple[Any, list[float]] | None = None) -> tuple[tuple[float, float], int]:
         """min |x - u_nom|^2 s.t. A x >= b, lo <= x <= hi; the slack QP if infeasible.
 
         Deadlock (a UAV behind another on the line to its slot: the constraint only slows
         it, never sends it round): if a pair constraint binds, the QP is solved again with
         the law's command turned to the right of that pair's normal by the speed the first
         solve took away (the right-hand rule; both UAVs of a pair turn the same way, so
-        they pass each other)."""
-        x, st = self._qp(u_nom, A, b)
-        if n_pairs and st == FILTERED:
+        they pass each other). ``ab``: A and b as lists, if the caller has them.
+
+        Whether a pair binds is first judged in Python floats: where every pair's slack
+        exceeds its bound by more than the rounding (ROUND_REL), none binds whichever
+        numpy's A @ x would find the least; otherwise numpy's slack decides."""
+        if ab is None:
+            ab = (A.tolist(), b.tolist())
+        x, st = self._qp(u_nom, A, b, ab=ab)
+        if n_pairs and st == FILTERED and not _pairs_clear(ab, n_pairs, x):
             slack = (A[:n_pairs] @ np.array(x) - b[:n_pairs]).tolist()
             j = _argmin(slack)
             if slack[j] <= DEADLOCK_SLACK * max(1.0, abs(float(b[j]))):
@@ -384,7 +466,7 @@ class SafetyFilter:
                     # the normal (pointing away from the neighbour, against the approach)
                     # turned counter-clockwise: the approach direction's right
                     tangent = np.array([-nrm[1], nrm[0]])
-                    x, st = self._qp(u_nom + lost * tangent, A, b, count=False)
+                    x, st = self._qp(u_nom + lost * tangent, A, b, count=False, ab=ab)
         return x, st
 
     def _constraints(self, A: Array) -> sparse.csc_matrix:
@@ -405,27 +487,34 @@ class SafetyFilter:
         g.data[m + 2:2 * m + 2] = -A[:, 1]
         return g
 
-    def _one_constraint(self, u_nom: Array, A: Array, b: Array) -> tuple[float, float] | None:
+    def _one_constraint(self, u_nom: Array, A: Array, b: Array, ab: tuple[Any, list[float]] | None = None
+                        ) -> tuple[float, float] | None:
         """The QP's optimum when it is the projection of ``u_nom`` onto the half-plane of
         one violated constraint, ``u_nom + (b_j - a_j . u_nom) a_j / |a_j|^2`` (the closed
         form of a single-constraint CBF-QP): if that point meets every other constraint and
         the box, it is the optimum over their intersection too (the optimum of a larger set,
         and inside the smaller one); ``u_nom`` itself if it meets them all (the screen of
         :meth:`apply`, in world coordinates, can differ from this test in the last bit).
-        None otherwise: Clarabel solves it."""
+        None otherwise: Clarabel solves it. ``ab``: A and b as lists, if the caller has them;
+        whether the point meets the other constraints is judged in Python floats where the
+        rounding (ROUND_REL) cannot change it, by numpy's A @ x otherwise."""
         # numpy's A @ x (BLAS, with fused multiply-adds) is kept where it decides; the
         # rest in Python floats, with numpy's elementwise arithmetic
         viol = (b - A @ u_nom).tolist()
         u0, u1 = u_nom.tolist()
         (lo0, lo1), (hi0, hi1) = self.params.lo, self.params.hi
-        if not any(v > 0.0 for v in viol) and lo0 <= u0 <= hi0 and lo1 <= u1 <= hi1:
-            return u0, u1  # feasible: the optimum is the law's own
+        for v in viol:
+            if v > 0.0:
+                break
+        else:
+            if lo0 <= u0 <= hi0 and lo1 <= u1 <= hi1:
+                return u0, u1  # feasible: the optimum is the law's own
         rows = bl = None
         for j, vj in enumerate(viol):
             if not vj > 0.0:
                 continue
             if rows is None:
-                rows, bl = A.tolist(), b.tolist()
+                rows, bl = ab if ab is not None else (A.tolist(), b.tolist())
             a0, a1 = rows[j]
             aa = a0 * a0 + a1 * a1
             if aa <= 0.0:
@@ -436,8 +525,11 @@ class SafetyFilter:
             x0, x1 = u0 + scale * a0, u1 + scale * a1
             if not (lo0 <= x0 <= hi0 and lo1 <= x1 <= hi1):
                 continue
-            ax = (A @ np.array([x0, x1])).tolist()
-            if all(r - bk >= -ONE_CONSTRAINT_TOL * (1.0 + abs(bk)) for r, bk in zip(ax, bl, strict=True)):
+            meets = _meets(rows, bl, x0, x1)
+            if meets is None:
+                ax = (A @ np.array([x0, x1])).tolist()
+                meets = all(r - bk >= -ONE_CONSTRAINT_TOL * (1.0 + abs(bk)) for r, bk in zip(ax, bl, strict=True))
+            if meets:
                 return x0, x1
         return None
 
@@ -479,11 +571,11 @@ class SafetyFilter:
                     best, best_d = c, d
         return np.clip(np.array(best if best is not None else (x0, x1)), lo, hi)
 
-    def _qp(self, u_nom: Array, A: Array, b: Array, count: bool = True
-            ) -> tuple[tuple[float, float], int]:
+    def _qp(self, u_nom: Array, A: Array, b: Array, count: bool = True,
+            ab: tuple[Any, list[float]] | None = None) -> tuple[tuple[float, float], int]:
         if count:
             self.solves += 1
-        x1 = self._one_constraint(u_nom, A, b)
+        x1 = self._one_constraint(u_nom, A, b, ab)
         if x1 is not None:
             return x1, FILTERED
         m = A.shape[0]
