@@ -116,15 +116,24 @@ def _world_velocity(trig: Array, u: Array) -> Array:
 
 
 class _Lists(NamedTuple):
-    """A small batch's inputs as Python lists (one conversion a tick, :meth:`SafetyFilter.apply`)."""
+    """A small batch's inputs as Python lists (one conversion a tick, :meth:`SafetyFilter.apply`):
+    the members' rows, the neighbours' columns (a loop over columns unpacks floats, not
+    rows: at 42 pairs it costs 6 us instead of 10)."""
 
-    p: list[list[float]]
+    pv: list[tuple[float, float, float, float]]  # position and world-frame velocity (_world_velocity)
     trig: list[list[float]]
-    u: list[list[float]]
     sensed: list[list[bool]] | None
     row: list[int]
-    nbp: list[list[float]]
-    nbv: list[list[float]]
+    q: list[list[float]]  # the neighbours' x and y
+    w: list[list[float]]  # their velocities' x and y
+
+
+def _pos_vel(pl: list[list[float]], tl: list[list[float]], ul: list[list[float]]
+             ) -> list[tuple[float, float, float, float]]:
+    """Per member (rows of p, trig, u as lists), its position and world-frame velocity, with
+    :func:`_world_velocity`'s arithmetic."""
+    return [(px, py, ci * u0 - si * u1, si * u0 + ci * u1)
+            for (px, py), (ci, si), (u0, u1, _) in zip(pl, tl, ul, strict=True)]
 
 
 def _argmin(xs: list[float]) -> int:
@@ -197,8 +206,9 @@ class SafetyFilter:
         # set _far_for, and a lower bound of its clearance there (m); None: not far
         self._far_for: ObstacleSet | None = None
         self._far: list[tuple[float, float, float] | None] = []
-        self._vo_max = 0.0  # the fastest obstacle of _far_for, m/s
+        self._far_k = (1.0, 0.0)  # the bound of the obstacles' reach, k1 |v| + k2 (m/s)
         self._keep_thr = np.zeros(0)  # (M,) an obstacle row above this margin cannot bind, m/s
+        self._keep_lists: tuple[list[float], list[list[float]]] = ([], [])  # it and the velocities, as lists
 
     def apply(self, p: Array, psi: Array, u: Array, nb: Neighbors, obs: ObstacleSet,
               sensed: np.ndarray | None, heading_trig: Array | None = None) -> np.ndarray:
@@ -214,9 +224,11 @@ class SafetyFilter:
         Up to :data:`SCALAR_ROWS` members, pairs and (member, obstacle) rows, the pairs
         and the screen run in Python floats with the same arithmetic, operation by
         operation (the same decisions: pairs exactly, the screen only ever letting more
-        members through to the exact test); the exact obstacle test and the QPs always
-        run on arrays, member by member, so a member gets the same command in a batch of
-        one as in a batch of all."""
+        members through to the exact test). The exact obstacle test of a few members
+        (circles and rects) runs in Python floats with the arrays' arithmetic, and each
+        member's QP is built in Python floats from its own rows, so a member gets the same
+        command in a batch of one as in a batch of all; numpy's A @ x (BLAS, whose fused
+        multiply-adds Python cannot repeat) stays wherever its bits decide."""
         P = self.params
         n = self.n
         status = np.zeros(n, dtype=np.int8)
@@ -224,9 +236,10 @@ class SafetyFilter:
             trig = np.stack([np.cos(psi), np.sin(psi)], -1)
         else:
             trig = heading_trig
-        has_obs = obs.m > 0 and (sensed is None or bool(np.count_nonzero(sensed)))
+        m = obs.m
+        has_obs = m > 0 and (sensed is None or bool(np.count_nonzero(sensed)))
         lists: _Lists | None = None
-        if n + nb.row.size + (n * obs.m if has_obs else 0) <= SCALAR_ROWS:
+        if n + nb.row.size + (n * m if has_obs else 0) <= SCALAR_ROWS:
             need_rows, near_rows, lists = self._screen_scalar(p, trig, u, nb, obs, sensed, has_obs)
         else:
             need_rows, near_rows = self._screen_arrays(p, trig, u, nb, obs, sensed, has_obs)
@@ -237,8 +250,9 @@ class SafetyFilter:
             hit = self._obstacle_rows(near_rows, p, trig, u, obs, sensed, ob_rows, lists)
             need_rows.update(i for i, h in zip(near_rows, hit, strict=True) if h)
         if has_obs and need_rows:  # a member that needs a QP for its pairs alone
+            sl = lists.sensed if lists is not None else None
             rest = sorted(i for i in need_rows if i not in ob_rows
-                          and (sensed is None or sensed[i].any()))
+                          and (sensed is None or (any(sl[i]) if sl is not None else sensed[i].any())))
             if rest:
                 self._obstacle_rows(rest, p, trig, u, obs, sensed, ob_rows, lists)
         if not need_rows:
@@ -252,25 +266,27 @@ class SafetyFilter:
         d2, g2 = P.d_min_m * P.d_min_m, 0.5 * P.gamma
         cut = None if lists is not None else np.searchsorted(nb.row, np.arange(n + 1)).tolist()
         for i in sorted(need_rows):
-            rows: list[tuple[float, float, float]] = []
             if lists is not None:
                 lo, hi = bisect_left(lists.row, i), bisect_right(lists.row, i)
-                (px, py), (ci, si) = lists.p[i], lists.trig[i]
-                pairs = zip(lists.nbp[lo:hi], lists.nbv[lo:hi], strict=True)
+                (px, py, _, _), (ci, si) = lists.pv[i], lists.trig[i]
+                (qx_, qy_), (wx_, wy_) = lists.q, lists.w
+                pairs = zip(qx_[lo:hi], qy_[lo:hi], wx_[lo:hi], wy_[lo:hi], strict=True)
             else:
                 lo, hi = cut[i], cut[i + 1]
                 (px, py), (ci, si) = p[i].tolist(), trig[i].tolist()
-                pairs = zip(nb.p[lo:hi].tolist(), nb.v[lo:hi].tolist(), strict=True)
-            if hi > lo:
-                for (qx, qy), (wx, wy) in pairs:
-                    dx, dy = px - qx, py - qy
-                    h = dx * dx + dy * dy - d2
-                    ax, ay = 2.0 * dx, 2.0 * dy
-                    rows.append((ax, ay, ax * wx + ay * wy - g2 * h))
-            rows += ob_rows.get(i, ())
+                pairs = zip(*nb.p[lo:hi].T.tolist(), *nb.v[lo:hi].T.tolist(), strict=True)
             # (R(psi)^T a): the constraint on the body-frame command
-            ab = [(ci * a0 + si * a1, -si * a0 + ci * a1) for a0, a1, _ in rows]
-            bl = [r[2] for r in rows]
+            ab: list[tuple[float, float]] = []
+            bl: list[float] = []
+            for qx, qy, wx, wy in pairs:
+                dx, dy = px - qx, py - qy
+                h = dx * dx + dy * dy - d2
+                ax, ay = 2.0 * dx, 2.0 * dy
+                ab.append((ci * ax + si * ay, -si * ax + ci * ay))
+                bl.append(ax * wx + ay * wy - g2 * h)
+            for a0, a1, bj in ob_rows.get(i, ()):
+                ab.append((ci * a0 + si * a1, -si * a0 + ci * a1))
+                bl.append(bj)
             x, st = self._solve(u[i, :2].copy(), np.array(ab), np.array(bl), hi - lo, (ab, bl))
             u[i, 0], u[i, 1] = x
             status[i] = st
@@ -294,16 +310,18 @@ class SafetyFilter:
         if self._keep_for is not obs:  # whether a constraint can bind: per obstacle set
             thr = self._box_speed + np.hypot(vo[:, 0], vo[:, 1]) * (1.0 + SCREEN_REL) + SCREEN_ABS
             self._keep_thr, self._keep_for = thr, obs
+            self._keep_lists = (thr.tolist(), vo.tolist())
         items = obs.gradient_items if len(rows) * obs.m <= SCALAR_ROWS else None
         if items is not None:
             if lists is not None:
-                pr, tr, ur = ([x[i] for i in rows] for x in (lists.p, lists.trig, lists.u))
-                sr = [] if lists.sensed is None else [[lists.sensed[i] for i in rows]]
+                pvr = [lists.pv[i] for i in rows]
+                sr = None if lists.sensed is None else [lists.sensed[i] for i in rows]
             else:
                 r = np.array(rows)
-                pr, tr, ur, *sr = (a[r].tolist() for a in (p, trig, u) + (() if sensed is None else (sensed,)))
-            if all(abs(px) <= SCALAR_COORD_M and abs(py) <= SCALAR_COORD_M for px, py in pr):
-                return self._obstacle_rows_scalar(rows, pr, tr, ur, obs, items, sr[0] if sr else None, out)
+                pvr = _pos_vel(p[r].tolist(), trig[r].tolist(), u[r].tolist())
+                sr = None if sensed is None else sensed[r].tolist()
+            if all(abs(px) <= SCALAR_COORD_M and abs(py) <= SCALAR_COORD_M for px, py, _, _ in pvr):
+                return self._obstacle_rows_scalar(rows, pvr, obs, items, sr, out)
         r = np.array(rows)
         cl, g = obs.clearance_gradient(p[r])
         margin = P.gamma_obstacle * (cl - P.d_safe_m)
@@ -319,21 +337,16 @@ class SafetyFilter:
             out[i] = [(a0, a1, bj) for (a0, a1), bj in zip(g[j][k].tolist(), ob[j][k].tolist(), strict=True)]
         return viol.any(axis=1).tolist()
 
-    def _obstacle_rows_scalar(self, rows: list[int], pr: list[list[float]], tr: list[list[float]],
-                              ur: list[list[float]], obs: ObstacleSet, items: list[tuple[float, ...]],
-                              sr: list[list[bool]] | None, out: dict[int, list[tuple[float, float, float]]]
-                              ) -> list[bool]:
-        """:meth:`_obstacle_rows` in Python floats (``pr``, ``tr``, ``ur``, ``sr``: the
-        rows' positions, cos and sin, commands and sensed masks)."""
+    def _obstacle_rows_scalar(self, rows: list[int], pvr: list[tuple[float, float, float, float]],
+                              obs: ObstacleSet, items: list[tuple[float, ...]], sr: list[list[bool]] | None,
+                              out: dict[int, list[tuple[float, float, float]]]) -> list[bool]:
+        """:meth:`_obstacle_rows` in Python floats (``pvr``, ``sr``: the rows' positions and
+        world-frame velocities (:func:`_pos_vel`), and sensed masks)."""
         gam, d_safe = self.params.gamma_obstacle, self.params.d_safe_m
-        vo = obs.velocity.tolist()
-        thr = self._keep_thr.tolist()
+        thr, vo = self._keep_lists
         hits = []
         for j, i in enumerate(rows):
-            px, py = pr[j]
-            ci, si = tr[j]
-            u0, u1 = ur[j][0], ur[j][1]
-            vx, vy = ci * u0 - si * u1, si * u0 + ci * u1  # _world_velocity
+            px, py, vx, vy = pvr[j]
             kept: list[tuple[float, float, float]] = []
             hit = False
             for m, item in enumerate(items):
@@ -387,19 +400,18 @@ class SafetyFilter:
         1-Lipschitz) stays far against its speed plus the fastest obstacle's (which bounds
         the closing speed of every obstacle): the hex-straight members 10-30 m from the
         rect skip the lower bound for seconds. The margins (1e-9 m relative to the
-        coordinates, SCREEN_REL and SCREEN_ABS on the speed) are far above the rounding."""
+        coordinates, as in the lower bound; SCREEN_REL and SCREEN_ABS on the speed, twice)
+        are far above the rounding."""
         P = self.params
         n = self.n
-        pl, tl, ul = p.tolist(), trig.tolist(), u.tolist()
+        tl = trig.tolist()
+        pv = _pos_vel(p.tolist(), tl, u.tolist())
         sl = None if sensed is None else sensed.tolist()
-        lists = _Lists(pl, tl, ul, sl, nb.row.tolist(), nb.p.tolist(), nb.v.tolist())
-        # each member's position and world-frame velocity (_world_velocity)
-        pv = [(px, py, ci * u0 - si * u1, si * u0 + ci * u1)
-              for (px, py), (ci, si), (u0, u1, _) in zip(pl, tl, ul, strict=True)]
+        lists = _Lists(pv, tl, sl, nb.row.tolist(), nb.p.T.tolist(), nb.v.T.tolist())
         need: set[int] = set()
         if lists.row:
             d2, g2 = P.d_min_m * P.d_min_m, 0.5 * P.gamma
-            for i, (qx, qy), (wx, wy) in zip(lists.row, lists.nbp, lists.nbv, strict=True):
+            for i, qx, qy, wx, wy in zip(lists.row, *lists.q, *lists.w, strict=True):
                 px, py, vx, vy = pv[i]
                 dx, dy = px - qx, py - qy
                 h = dx * dx + dy * dy - d2
@@ -412,22 +424,24 @@ class SafetyFilter:
         items = obs.screen_items
         if self._far_for is not obs:  # another obstacle set (a moving one: every tick)
             self._far_for, self._far = obs, [None] * n
-            self._vo_max = max(math.hypot(item[7], item[8]) for item in items)
-        far, vo_max = self._far, self._vo_max
+            # the reach of every obstacle is below k1 |v| + k2 (m/s)
+            vo_max = max(math.hypot(item[7], item[8]) for item in items)
+            k1 = (1.0 + SCREEN_REL) * (1.0 + SCREEN_REL)
+            self._far_k = (k1, vo_max * k1 + SCREEN_ABS * (2.0 + SCREEN_REL))
+        far, (k1, k2) = self._far, self._far_k
         near: list[int] = []
-        for i in range(n):
+        # the members not far by their certificate (px, py, c0: c0 less the margin of the
+        # coordinates there; the clearance is 1-Lipschitz in p)
+        todo = [i for i, ((px, py, vx, vy), cert) in enumerate(zip(pv, far, strict=True))
+                if cert is None or not gam * (cert[2] - math.hypot(px - cert[0], py - cert[1]) * (1.0 + 2e-9)
+                                              - d_safe) >= math.hypot(vx, vy) * k1 + k2]
+        for i in todo:
             px, py, vx, vy = pv[i]
-            cert = far[i]
-            if cert is not None:  # far last time: the clearance is 1-Lipschitz in p
-                fx, fy, c0 = cert
-                c_min = c0 - math.hypot(px - fx, py - fy) - 1e-9 * (1.0 + abs(px) + abs(py) + abs(fx) + abs(fy))
-                reach = (math.hypot(vx, vy) + vo_max) * (1.0 + SCREEN_REL) + SCREEN_ABS
-                if gam * (c_min - d_safe) >= reach * (1.0 + SCREEN_REL) + SCREEN_ABS:
-                    continue
             c_low = math.inf
             for m, item in enumerate(items):
                 c_lb = clearance_lower_bound(item, px, py)
-                c_low = min(c_low, c_lb)
+                if c_lb < c_low or c_lb != c_lb:  # a NaN stays: no certificate
+                    c_low = c_lb
                 if sl is not None and not sl[i][m]:
                     continue
                 wx, wy = vx - item[7], vy - item[8]
@@ -436,8 +450,8 @@ class SafetyFilter:
                     near.append(i)
                     far[i] = None
                     break
-            else:
-                far[i] = (px, py, c_low)
+            else:  # the margin 1e-9 (1 + |px| + |py| + |fx| + |fy|) m, less its part in |p - f|
+                far[i] = (px, py, c_low - 1e-9 * (1.0 + 2.0 * (abs(px) + abs(py)))) if c_low == c_low else None
         return need, near, lists
 
     def _solve(self, u_nom: Array, A: Array, b: Array, n_pairs: int = 0,
