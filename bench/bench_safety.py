@@ -12,6 +12,10 @@ bare PI + integrate step of bench_engine.py as the floor:
 Also the solver time per QP (members x ticks that were solved): wall time of the
 filter's solves over their count, from one profiled run.
 
+One short filtered run comes first, untimed: the first filter of a process imports Clarabel
+and scipy.sparse (about 80 ms), which made the first timed run of hex-straight (0.3 s) a
+quarter slower and decided the median of three.
+
     .venv/bin/python bench/bench_safety.py [--reps 3] [--quick]
 """
 
@@ -123,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args(argv)
+    run_inprocess(with_safety(load_scenario("hex-straight", ["duration_s=1"]), True))  # the imports, untimed
     rows = []
     for name, s, spread in cases(a.quick):
         rows.append(run_case(name, s, spread, a.reps))
