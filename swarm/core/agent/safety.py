@@ -248,7 +248,7 @@ class SafetyFilter:
         ob_rows: dict[int, list[tuple[float, float, float]]] = {}
         if near_rows:
             hit = self._obstacle_rows(near_rows, p, trig, u, obs, sensed, ob_rows, lists)
-            need_rows.update(i for i, h in zip(near_rows, hit, strict=True) if h)
+            need_rows.update([i for i, h in zip(near_rows, hit, strict=True) if h])
         if has_obs and need_rows:  # a member that needs a QP for its pairs alone
             sl = lists.sensed if lists is not None else None
             rest = sorted(i for i in need_rows if i not in ob_rows
@@ -320,8 +320,9 @@ class SafetyFilter:
                 r = np.array(rows)
                 pvr = _pos_vel(p[r].tolist(), trig[r].tolist(), u[r].tolist())
                 sr = None if sensed is None else sensed[r].tolist()
-            if all(abs(px) <= SCALAR_COORD_M and abs(py) <= SCALAR_COORD_M for px, py, _, _ in pvr):
-                return self._obstacle_rows_scalar(rows, pvr, obs, items, sr, out)
+            hits = self._obstacle_rows_scalar(rows, pvr, obs, items, sr, out)
+            if hits is not None:
+                return hits
         r = np.array(rows)
         cl, g = obs.clearance_gradient(p[r])
         margin = P.gamma_obstacle * (cl - P.d_safe_m)
@@ -339,9 +340,13 @@ class SafetyFilter:
 
     def _obstacle_rows_scalar(self, rows: list[int], pvr: list[tuple[float, float, float, float]],
                               obs: ObstacleSet, items: list[tuple[float, ...]], sr: list[list[bool]] | None,
-                              out: dict[int, list[tuple[float, float, float]]]) -> list[bool]:
+                              out: dict[int, list[tuple[float, float, float]]]) -> list[bool] | None:
         """:meth:`_obstacle_rows` in Python floats (``pvr``, ``sr``: the rows' positions and
-        world-frame velocities (:func:`_pos_vel`), and sensed masks)."""
+        world-frame velocities (:func:`_pos_vel`), and sensed masks); None, and nothing in
+        ``out``, if a position is beyond :data:`SCALAR_COORD_M` (or NaN)."""
+        for px, py, _, _ in pvr:
+            if not (abs(px) <= SCALAR_COORD_M and abs(py) <= SCALAR_COORD_M):
+                return None
         gam, d_safe = self.params.gamma_obstacle, self.params.d_safe_m
         thr, vo = self._keep_lists
         hits = []
