@@ -13,7 +13,10 @@ same fixed block of draws for every message whatever its fate (lost,
 partitioned, delivered), so changing one parameter (say the loss rate) or
 adding a partition leaves the draws of every other message alone. The bytes
 flipped by corruption come from a second per-link stream
-(``[seed, sender, receiver, 0xFA17, 1]``).
+(``[seed, sender, receiver, 0xFA17, 1]``), and the head-of-line stalls of an
+in-order link (``hol > 0``) from a third (``[seed, sender, receiver, 0xFA17, 2]``,
+three uniforms per message whatever its fate), so that turning them on leaves
+every other draw of the link alone.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from faults.models import GilbertElliott, corrupt_payload, delay_ms, perturb_state
+from faults.models import GilbertElliott, corrupt_payload, delay_ms, hol_stall_ms, perturb_state
 from swarm.core.errors import DecodeError
 from swarm.core.faults_config import LINK_COUNTERS as COUNTERS
 from swarm.core.faults_config import FaultsConfig, LinkParams
@@ -77,7 +80,7 @@ class _Link:
     """State of one directed link: parameters, random streams, loss chain, counters."""
 
     __slots__ = ("sender", "receiver", "sender_layer", "receiver_layer", "params", "rng",
-                 "_crng", "_seed", "ge", "counts", "_u", "_z", "_k")
+                 "_crng", "_seed", "ge", "counts", "_u", "_z", "_k", "_hrng", "_h", "_hk", "last_at")
 
     def __init__(self, seed: int, sender: int, receiver: int, sender_layer: int,
                  receiver_layer: int, params: LinkParams) -> None:
@@ -94,6 +97,11 @@ class _Link:
         self._u: list[list[float]] = []
         self._z: list[list[float]] = []
         self._k = 0
+        self._hrng = (np.random.default_rng([seed, sender, receiver, SALT, 2])
+                      if params.hol > 0.0 else None)
+        self._h: list[list[float]] = []
+        self._hk = 0
+        self.last_at = -np.inf  # in-order link: no copy is due before the previous one
 
     def draws(self) -> tuple[list[float], list[float]]:
         """The fixed block of draws of the next message: _N_U uniforms and 3 normals.
@@ -107,6 +115,17 @@ class _Link:
             k = 0
         self._k = k + 1
         return self._u[k], self._z[k]
+
+    def hol_draws(self) -> list[float]:
+        """The head-of-line draws of the next message (stall?, kind, length), from the
+        link's third stream, _BLOCK messages at a time."""
+        assert self._hrng is not None
+        k = self._hk
+        if k == len(self._h):
+            self._h = self._hrng.random((_BLOCK, 3)).tolist()
+            k = 0
+        self._hk = k + 1
+        return self._h[k]
 
     def corruption_rng(self) -> np.random.Generator:
         if self._crng is None:
@@ -181,6 +200,7 @@ class FaultLayer:
             c["delivered"] += 1
             return [Delivery(now, msg, payload, False, sender, receiver)]
         u, z = link.draws()
+        h = link.hol_draws() if p.hol > 0.0 else None
         lost = link.ge.lost(u[_U_GE]) if link.ge is not None else u[_U_LOSS] < p.loss
         if self._has_partitions and self.config.partitioned(
                 sender, receiver, link.sender_layer, link.receiver_layer, now=now):
@@ -207,7 +227,15 @@ class FaultLayer:
                 c["corrupted"] += 1
                 if payload is not None:
                     data = corrupt_payload(payload, link.corruption_rng())
-            out.append(Delivery(now + d_ms * 1e-3, msg, data, bad, sender, receiver))
+            at = now + d_ms * 1e-3
+            if h is not None:  # an in-order link: held behind a lost segment, and behind the last
+                if j == 0 and h[0] < p.hol:
+                    c["stalled"] += 1
+                    at += 1e-3 * hol_stall_ms(h[1], h[2], fast_ms=p.hol_fast_ms, fast_mean=p.hol_fast_mean,
+                                              rto=p.hol_rto, rto_ms=p.hol_rto_ms, backoff=p.hol_backoff)
+                at = max(at, link.last_at)
+                link.last_at = at
+            out.append(Delivery(at, msg, data, bad, sender, receiver))
         c["delivered"] += copies
         return out
 

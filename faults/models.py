@@ -106,6 +106,34 @@ class GilbertElliott:
         return was_bad
 
 
+# ------------------------------------------------------------------ head-of-line stalls
+HOL_MAX_BACKOFFS = 2  # a timeout doubles at most this many times (4 x: longer, the 1 s lease ends the session)
+
+
+def geometric(u: float, p: float) -> int:
+    """The number of failures before the first success of probability ``p`` (0, 1], from
+    one uniform ``u`` in [0, 1): P(k) = (1 - p)^k p (inverse transform)."""
+    if p >= 1.0:
+        return 0
+    return int(math.log1p(-u) / math.log1p(-p))
+
+
+def hol_stall_ms(u_kind: float, u_len: float, *, fast_ms: float, fast_mean: float, rto: float,
+                 rto_ms: float, backoff: float) -> float:
+    """How long a message held by a lost segment of an in-order link (TCP) waits, ms.
+
+    With probability ``rto`` the resend waits for a retransmission timeout: ``rto_ms``
+    doubled once more with probability ``backoff`` each time (the resend lost again), at
+    most :data:`HOL_MAX_BACKOFFS` times. Otherwise the next segment triggers the resend
+    (fast retransmit): ``k`` times ``fast_ms`` (a message period on a link that carries
+    one flow), ``k >= 1`` geometric with mean ``fast_mean``. ``u_kind`` picks the kind,
+    ``u_len`` the length."""
+    if u_kind < rto:
+        j = geometric(u_len, 1.0 - backoff) if backoff > 0.0 else 0
+        return rto_ms * float(2 ** min(j, HOL_MAX_BACKOFFS))
+    return fast_ms * (1 + geometric(u_len, 1.0 / fast_mean))
+
+
 # ------------------------------------------------------------------ windows
 def in_window(now: float, t0_s: float, t1_s: float) -> bool:
     """True for ``now`` (s) in the half-open window [t0_s, t1_s)."""

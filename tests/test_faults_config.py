@@ -276,10 +276,11 @@ def test_a_preset_under_its_own_keys_and_on_a_link() -> None:
     """Keys given beside a preset win over it; a link override may name one too."""
     fc = parse_faults({"preset": "tcp-loss-5", "loss": 0.06, "link": [{"to": [3], "preset": "udp-loss-20"}]},
                       "t.toml")
-    assert fc.link.loss == 0.06 and fc.link.loss_model == "gilbert-elliott" and fc.link.mean_burst == 5.2
+    assert fc.link.loss == 0.06 and fc.link.hol == 0.0533 and fc.link.hol_rto_ms == 210.0
     three = fc.link_params(1, 3, 0, 1)
     assert three.loss == 0.207 and three.delay_ms == 0.44 and three.loss_model == "bernoulli"
-    assert three.reorder == 0.0  # a preset names every key it fits, so it does not mix with the table's
+    # a preset names every key it fits (and zeroes the other kind's), so it does not mix
+    assert three.reorder == 0.0 and three.hol == 0.0
 
 
 @pytest.mark.parametrize(("table", "key"), [({"preset": "tcp-loss-7"}, "faults.preset"),

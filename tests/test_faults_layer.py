@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from faults.layer import COUNTERS, DelayQueue, Delivery, FaultLayer
-from faults.models import gilbert_elliott_probs
+from faults.models import HOL_MAX_BACKOFFS, geometric, gilbert_elliott_probs, hol_stall_ms
 from swarm.core.errors import ConfigError
 from swarm.core.faults_config import parse_faults
 from swarm.core.messages import PoseMsg, StateMsg
@@ -62,7 +62,7 @@ def test_no_fault_is_a_wire() -> None:
     assert d == Delivery(3.5, m, b"xyz", False, 1, 2)
     assert d.msg is m
     assert fl.link_counters(1, 2) == {"sent": 1, "lost": 0, "partitioned": 0, "duplicated": 0,
-                                      "corrupted": 0, "delivered": 1}
+                                      "corrupted": 0, "delivered": 1, "stalled": 0}
 
 
 def test_unknown_endpoint() -> None:
@@ -239,6 +239,52 @@ def test_reorder_adds_its_delay_and_reorders() -> None:
         q.extend(fl.transmit(1, 3, state(1, k), now=k * DT))
     seqs = [x.msg.seq for x in q.pop_due(1e9)]
     assert sorted(seqs) == list(range(200)) and seqs != sorted(seqs)
+
+
+# ------------------------------------------------------------------ head-of-line stalls
+def test_geometric_and_the_stall_lengths_by_hand() -> None:
+    assert geometric(0.0, 0.5) == 0 and geometric(0.49, 0.5) == 0 and geometric(0.5, 0.5) == 1
+    assert geometric(0.75, 0.5) == 2 and geometric(0.3, 1.0) == 0
+    kw = {"fast_ms": 20.0, "fast_mean": 2.0, "rto": 0.1, "rto_ms": 200.0, "backoff": 0.5}
+    assert hol_stall_ms(0.5, 0.2, **kw) == 20.0  # fast: k = 1 + geometric(0.2, 1/2) = 1
+    assert hol_stall_ms(0.5, 0.8, **kw) == 60.0  # k = 1 + 2
+    assert hol_stall_ms(0.05, 0.2, **kw) == 200.0  # a timeout, not doubled (P = 1 - backoff)
+    assert hol_stall_ms(0.05, 0.6, **kw) == 400.0  # doubled once
+    assert hol_stall_ms(0.05, 1.0 - 1e-12, **kw) == 200.0 * 2 ** HOL_MAX_BACKOFFS == 800.0  # capped
+
+
+def test_head_of_line_stalls_rate_length_and_order() -> None:
+    """An in-order link: the share of messages that start a stall is ``hol``; the extra
+    delay of a stall's first message has the model's mean; every copy is due no earlier
+    than the one before it (TCP delivers in order); nothing is lost."""
+    q, fast, mean, rto, rto_ms, b = 0.05, 20.0, 1.6, 0.1, 200.0, 0.25
+    fl = layer({"delay_ms": 0.5, "hol": q, "hol_fast_ms": fast, "hol_fast_mean": mean, "hol_rto": rto,
+                "hol_rto_ms": rto_ms, "hol_backoff": b})
+    out = send(fl, 1, 2, N)
+    at = [d.deliver_at for ds in out for d in ds]
+    assert len(at) == N and all(a <= b_ for a, b_ in zip(at, at[1:], strict=False))  # in order, all there
+    c = fl.link_counters(1, 2)
+    assert within(c["stalled"] / N, q, math.sqrt(q * (1 - q) / N))
+    # a stall's first message: own delay 0.5 ms plus the stall, unless the previous stall
+    # still holds it; the ones that start a stall after a clear gap show the model's mean
+    d = delays_ms(out)
+    starts = [k for k in range(1, N) if d[k] > 0.5 + 1e-6 and d[k] - d[k - 1] > DT * 1e3 - 1e-6]
+    mean_j = sum(2.0 ** min(j, HOL_MAX_BACKOFFS) * b ** j * (1 - b) for j in range(60))
+    expected = (1 - rto) * fast * mean + rto * rto_ms * mean_j
+    lengths = np.array([d[k] - 0.5 for k in starts])
+    assert lengths.size > 0.8 * c["stalled"]
+    assert within(lengths.mean(), expected, lengths.std() / math.sqrt(lengths.size))
+
+
+def test_head_of_line_stalls_leave_every_other_draw_alone() -> None:
+    """hol draws from its own stream: the same messages are lost with it on and off, and
+    a message that no stall touches has the same delay."""
+    base = {"delay_ms": 5.0, "jitter_ms": 2.0, "loss": 0.1}
+    off = send(layer(base), 1, 2, 2000)
+    on = send(layer({**base, "hol": 0.02}), 1, 2, 2000)
+    assert (lost_mask(off) == lost_mask(on)).all()
+    same = [a[0].deliver_at == b_[0].deliver_at for a, b_ in zip(off, on, strict=True) if a]
+    assert sum(same) > 0.5 * len(same) and not all(same)
 
 
 def test_corruption_changes_the_payload() -> None:

@@ -218,11 +218,12 @@ FAULTS = ("faults.delay_ms=60", "faults.jitter_ms=30", "faults.loss=0.1",
           "faults.noise_pos_m=0.05", "faults.compensation=true")
 
 
-@pytest.mark.parametrize("name", ["v-straight", "hex-straight"])
-def test_in_memory_lockstep_with_faults_equals_inprocess(name: str) -> None:
+@pytest.mark.parametrize("name,faults", [("v-straight", FAULTS), ("hex-straight", FAULTS),
+                                         ("v-straight", ("faults.preset='tcp-loss-5'", "faults.corrupt=0.15"))])
+def test_in_memory_lockstep_with_faults_equals_inprocess(name: str, faults: tuple[str, ...]) -> None:
     """The fault layer in each agent's seam gives what the in-process fault bus gives, and
-    the world's ledger the same fault metrics."""
-    s = load_scenario(name, ["duration_s=10.0", *FAULTS])
+    the world's ledger the same fault metrics (also with head-of-line stalls: tcp-loss-5)."""
+    s = load_scenario(name, ["duration_s=10.0", *faults])
     bus = FakeBus(s, 3)
     nodes = dict(bus.nodes)
     w = bus.fly()

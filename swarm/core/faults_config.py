@@ -47,7 +47,7 @@ from swarm.core.errors import ConfigError
 
 JITTER_KINDS = ("uniform", "normal", "pareto")
 # the fault layer's counters of one link (faults.layer.FaultLayer.link_counters)
-LINK_COUNTERS = ("sent", "lost", "partitioned", "duplicated", "corrupted", "delivered")
+LINK_COUNTERS = ("sent", "lost", "partitioned", "duplicated", "corrupted", "delivered", "stalled")
 LOSS_MODELS = ("bernoulli", "gilbert-elliott")
 
 
@@ -81,6 +81,18 @@ class LinkParams:
     reorder_ms: float = _f(50.0, "extra delay of a reordered copy, ms", lo=0.0)
     corrupt: float = _f(0.0, "probability a copy has 1-3 bytes of its payload flipped",
                         lo=0.0, hi=1.0)
+    hol: float = _f(0.0, "in-order link (TCP): probability a message is held by a lost "
+                    "segment (a head-of-line stall: every later message waits behind it)",
+                    lo=0.0, hi=1.0)
+    hol_fast_ms: float = _f(20.0, "a stall that the next segment ends (fast retransmit): this "
+                            "per count, ms (one message period at 50 Hz)", lo=0.0)
+    hol_fast_mean: float = _f(1.6, "mean count (>= 1, geometric) of hol_fast_ms in such a stall",
+                              lo=1.0)
+    hol_rto: float = _f(0.1, "share of the stalls that wait a retransmission timeout",
+                        lo=0.0, hi=1.0)
+    hol_rto_ms: float = _f(200.0, "the retransmission timeout, ms (Linux's minimum)", lo=0.0)
+    hol_backoff: float = _f(0.25, "probability a timeout doubles once more (the resend lost "
+                            "again)", lo=0.0, hi=0.99)
     noise_pos_m: float = _f(0.0, "std of the error added to a received x, y, m", lo=0.0)
     bias_pos_m: tuple[float, float] = _f((0.0, 0.0), "constant error added to a received "
                                          "(x, y), m")
@@ -92,7 +104,7 @@ class LinkParams:
         """True if this link passes every message unchanged, at once."""
         return (self.delay_ms == 0.0 and self.jitter_ms == 0.0 and self.loss == 0.0
                 and self.duplicate == 0.0 and (self.reorder == 0.0 or self.reorder_ms == 0.0)
-                and self.corrupt == 0.0 and self.noise_pos_m == 0.0
+                and self.corrupt == 0.0 and self.hol == 0.0 and self.noise_pos_m == 0.0
                 and self.bias_pos_m == (0.0, 0.0) and self.noise_psi_rad == 0.0)
 
 
@@ -350,31 +362,38 @@ def _array(src: str, key: str, v: Any) -> list[Any]:
     return v
 
 
-_TCP = {"delay_ms": 0.58, "jitter_ms": 0.15, "jitter": "normal"}
-_UDP = {"delay_ms": 0.44, "jitter_ms": 0.09, "jitter": "normal", "loss_model": "bernoulli", "reorder": 0.0}
+# each names every key it fits (and zeroes the other kind's), so that a preset on a link
+# does not mix with the table's
+_TCP = {"delay_ms": 0.58, "jitter_ms": 0.15, "jitter": "normal", "loss": 0.0, "loss_model": "bernoulli",
+        "reorder": 0.0, "hol_fast_ms": 20.0}
+_UDP = {"delay_ms": 0.44, "jitter_ms": 0.09, "jitter": "normal", "loss_model": "bernoulli", "reorder": 0.0,
+        "hol": 0.0}
 # Named link settings fitted to kernel packet loss (nftables, on the wire between network
-# namespaces, 50 Hz, 100-byte messages: bench/KERNEL_FAULTS.md §5, bench/kernel_faults.py
-# --part fit). "udp-loss-p": zenoh over UDP, plain message loss (1 - (1 - p)^links);
-# "tcp-loss-p": zenoh over TCP, whose head-of-line stalls a follower sees as lost states in
-# bursts plus one-period reorders (they match the measured age-of-information p99 and
-# mean, not its shape; the 20 % ones leave out the session losses). "-2links": the loss
-# on both ends' links. Keys given beside ``preset`` override the preset's.
+# namespaces, 50 Hz, 100-byte messages: bench/KERNEL_FAULTS.md §5, bench/kernel_faults.py;
+# each checked against the measurement by bench/preset_check.py). "udp-loss-p": zenoh
+# over UDP, plain message loss (1 - (1 - p)^links). "tcp-loss-p": zenoh over TCP, which
+# loses nothing but holds every message behind a lost segment: head-of-line stalls
+# (``hol``: the share of messages that start one, measured; a stall is a message period
+# or two when the next segment triggers the resend, a retransmission timeout of about
+# 210-230 ms otherwise, doubled when the resend is lost). The 20 % ones leave out the
+# session losses (the 1 s lease ending in a stall). "-2links": the loss on both ends'
+# links. Keys given beside ``preset`` override the preset's.
 PRESETS: dict[str, dict[str, Any]] = {
     "udp-loss-1": {**_UDP, "loss": 0.018},
     "udp-loss-5": {**_UDP, "loss": 0.042},
     "udp-loss-20": {**_UDP, "loss": 0.207},
     "udp-loss-5-2links": {**_UDP, "loss": 0.103},
     "udp-loss-20-2links": {**_UDP, "loss": 0.338},
-    "tcp-loss-1": {**_TCP, "loss": 0.019, "loss_model": "gilbert-elliott", "mean_burst": 16.0,
-                   "reorder": 0.003, "reorder_ms": 12.0},
-    "tcp-loss-5": {**_TCP, "loss": 0.052, "loss_model": "gilbert-elliott", "mean_burst": 5.2,
-                   "reorder": 0.082, "reorder_ms": 20.0},
-    "tcp-loss-20": {**_TCP, "loss": 0.45, "loss_model": "gilbert-elliott", "mean_burst": 8.9,
-                    "reorder": 0.105, "reorder_ms": 20.0},
-    "tcp-loss-5-2links": {**_TCP, "loss": 0.1325, "loss_model": "gilbert-elliott", "mean_burst": 5.9,
-                          "reorder": 0.0967, "reorder_ms": 20.2},
-    "tcp-loss-20-2links": {**_TCP, "loss": 0.81, "loss_model": "gilbert-elliott", "mean_burst": 28.6,
-                           "reorder": 0.055, "reorder_ms": 20.0},
+    "tcp-loss-1": {**_TCP, "hol": 0.0083, "hol_fast_mean": 1.0, "hol_rto": 0.6, "hol_rto_ms": 230.0,
+                   "hol_backoff": 0.3},
+    "tcp-loss-5": {**_TCP, "hol": 0.0533, "hol_fast_mean": 1.6, "hol_rto": 0.08, "hol_rto_ms": 210.0,
+                   "hol_backoff": 0.02},
+    "tcp-loss-20": {**_TCP, "hol": 0.12, "hol_fast_mean": 1.5, "hol_rto": 0.24, "hol_rto_ms": 220.0,
+                    "hol_backoff": 0.2},
+    "tcp-loss-5-2links": {**_TCP, "hol": 0.0833, "hol_fast_mean": 1.8, "hol_rto": 0.16, "hol_rto_ms": 215.0,
+                          "hol_backoff": 0.04},
+    "tcp-loss-20-2links": {**_TCP, "hol": 0.0967, "hol_fast_mean": 1.6, "hol_rto": 0.5, "hol_rto_ms": 220.0,
+                           "hol_backoff": 0.35},
 }
 
 

@@ -41,7 +41,8 @@ from swarm.core.messages import (
 )
 from swarm.core.obstacles import MAX_PATH_POINTS, MAX_VERTICES, path_problem, polygon_problem, velocity_problem
 
-SCHEMA_VERSION = 5  # 3: neighbors, cmd.safety; 4: obstacle motion, tick.rejoining; 5: batched wire
+SCHEMA_VERSION = 6  # 3: neighbors, cmd.safety; 4: obstacle motion, tick.rejoining; 5: batched wire;
+# 6: the faults reply's link counters have `stalled` (head-of-line stalls)
 MAX_ITEMS = 4096  # longest list (obstacles, ids, samples) accepted
 UINT_MAX = 2**31 - 1  # every integer field (ids, ticks, counts) at most this
 UINT63_MAX = 2**63 - 1  # the wall clock (ns) at most this
