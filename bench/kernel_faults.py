@@ -50,6 +50,7 @@ import queue
 import re
 import shutil
 import signal
+import statistics
 import struct
 import subprocess
 import sys
@@ -943,6 +944,30 @@ def simulate_hol(q: float, stalls_ms: list[float], m: int, rate: float, base_ms:
     return sends, np.where(rng.random(m) < loss, np.nan, arrive)
 
 
+RTO_STALL_MS = 150.0  # a stall longer than this waited a retransmission timeout (Linux: >= 200 ms)
+
+
+def hol_fit(starts_ms: list[float], n: int, rate: float) -> dict[str, float]:
+    """The fault layer's head-of-line settings (``faults.hol*``) read off the measured
+    stalls: ``hol`` their share of the messages; ``hol_rto`` the share longer than
+    RTO_STALL_MS, ``hol_rto_ms`` the median of those not doubled (under 1.6 x the
+    shortest), ``hol_backoff`` the share of them that were; ``hol_fast_mean`` the mean
+    count of message periods of the others (at least 1). The presets in
+    swarm/core/faults_config.py start from these and are tuned to the measured age of
+    information (bench/preset_check.py checks them)."""
+    period = 1e3 / rate
+    rto = sorted(x for x in starts_ms if x > RTO_STALL_MS)
+    fast = [max(1, round(x / period)) for x in starts_ms if x <= RTO_STALL_MS]
+    single = [x for x in rto if x < 1.6 * rto[0]] if rto else []
+    out = {"hol": round(len(starts_ms) / n, 4) if n else 0.0, "hol_fast_ms": round(period, 1),
+           "hol_fast_mean": round(sum(fast) / len(fast), 2) if fast else 1.0,
+           "hol_rto": round(len(rto) / len(starts_ms), 3) if starts_ms else 0.0}
+    if rto:
+        out |= {"hol_rto_ms": round(statistics.median(single), 1),
+                "hol_backoff": round((len(rto) - len(single)) / len(rto), 3)}
+    return out
+
+
 def hol_model_check(clean: dict[str, Any], lossy: dict[str, Any]) -> dict[str, Any]:
     import numpy as np
     st, rate = lossy["stats"], lossy["spec"]["rate"]
@@ -957,6 +982,7 @@ def hol_model_check(clean: dict[str, Any], lossy: dict[str, Any]) -> dict[str, A
     ages = (recvs[ok] - sends[ok]) * 1e3
     qs = (50, 90, 99, 99.9)
     return {"q_stall_per_message": round(q, 4), "stall_ms": [round(x, 1) for x in starts],
+            "hol_fit": hol_fit(starts, st["sent"], rate),
             "model": {f"p{x}": round(float(np.percentile(ages, x)), 2) for x in qs}
             | {"aoi_ms": aoi(sends, recvs)},
             "measured": {f"p{x}": round(pct(st["ages_ms"], x) or 0.0, 2) for x in qs}
@@ -1262,6 +1288,7 @@ def main() -> int:
                          f"{v['tcp_model']['model']['aoi_ms'].get('max')}; ages p50/p90/p99"
                          f" measured {[v['tcp_model']['measured'][q] for q in ('p50', 'p90', 'p99')]}"
                          f" HOL model {[v['tcp_model']['model'][q] for q in ('p50', 'p90', 'p99')]}"
+                         f"; faults.hol* from the stalls {v['tcp_model']['hol_fit']}"
                          if "tcp_model" in v else ""), flush=True)
         if "udp" in parts:
             n_udp = a.n or (250 if a.quick else 400)
@@ -1290,6 +1317,9 @@ def main() -> int:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps(doc, indent=1) + "\n")
         print(f"wrote {a.out}", flush=True)
+    if doc.get("presets") and a.out == RESULTS:  # the README's table: each preset beside its measurement
+        import preset_check
+        preset_check.main([])
     return 0
 
 

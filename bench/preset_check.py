@@ -69,10 +69,10 @@ def row(preset: str, measured: dict[str, Any], n: int) -> dict[str, Any]:
     return {"preset": preset, "measurement": ROWS[preset], "model": model, "measured": meas, "deviation_pct": dev}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--messages", type=int, default=50_000)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     unchecked = sorted(set(PRESETS) - set(ROWS))
     if unchecked:
         print(f"presets with no measurement to check against: {', '.join(unchecked)}", file=sys.stderr)
