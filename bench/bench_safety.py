@@ -16,7 +16,7 @@ One short filtered run comes first, untimed: the first filter of a process impor
 and scipy.sparse (about 80 ms), which made the first timed run of hex-straight (0.3 s) a
 quarter slower and decided the median of three.
 
-    .venv/bin/python bench/bench_safety.py [--reps 3] [--quick]
+    .venv/bin/python bench/bench_safety.py [--reps 3] [--quick] [--cases hex-straight]
 """
 
 from __future__ import annotations
@@ -126,14 +126,20 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--cases", default=None, help="comma-separated case names (default: all); "
+                    "results are then not written")
     a = ap.parse_args(argv)
     run_inprocess(with_safety(load_scenario("hex-straight", ["duration_s=1"]), True))  # the imports, untimed
     rows = []
+    only = set(a.cases.split(",")) if a.cases else None
     for name, s, spread in cases(a.quick):
+        if only is not None and name not in only:
+            continue
         rows.append(run_case(name, s, spread, a.reps))
         print(f"  {name}: done", file=sys.stderr)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(rows, indent=1))
+    if only is None:
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        RESULTS.write_text(json.dumps(rows, indent=1))
     print(table(rows))
     return 0
 
