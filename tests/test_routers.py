@@ -36,12 +36,13 @@ def routers_of(launcher: subprocess.Popen[str]) -> dict[str, psutil.Process]:
 
 
 def fly_and_kill_router(out: Path, name: str, args: list[str], tick: int, watch_factory: Any,
-                        kill: tuple[str, ...] = ("router-1",)) -> tuple[int, str]:
+                        kill: tuple[str, ...] = ("router-1",), first: int | str = 1) -> tuple[int, str]:
     """``swarm run name --routers 2 args``; SIGKILL the routers ``kill`` once the world has
-    ticked ``tick`` (watched through router-2, which UAV 1's agent lists first)."""
+    ticked ``tick`` (watched through router-2, which the first agent process, ``--id
+    first``, lists first)."""
     launcher = start_run(out, name, "--routers", "2", *args)
     try:
-        agent, endpoint, run, key = find_agent(launcher, 1)
+        agent, endpoint, run, key = find_agent(launcher, first)  # type: ignore[arg-type]
         assert endpoint == next(a for a in agent.cmdline() if a.startswith(("tcp/", "tls/")))
         watch_factory(endpoint, run, key).wait_tick(tick)
         rs = routers_of(launcher)
@@ -74,11 +75,15 @@ def check_failover(m: dict[str, Any]) -> None:
 
 
 @pytest.mark.timeout(180)
-def test_realtime_run_survives_a_kill_9_of_one_router(tmp_path: Path, watch_factory: Any,
-                                                       no_orphans: None) -> None:
+@pytest.mark.parametrize("extra", [(), ("--agents-per-process", "2", "--wire", "batched")],
+                         ids=["per-uav", "composed-batched"])
+def test_realtime_run_survives_a_kill_9_of_one_router(extra: tuple[str, ...], tmp_path: Path,
+                                                       watch_factory: Any, no_orphans: None) -> None:
+    """Also with composed agents on the batched wire: a process of two UAVs fails over
+    as one session, its two tokens with it."""
     out = tmp_path / "run"
-    rc, err = fly_and_kill_router(out, "v-straight", ["--engine", "realtime", "--set", "duration_s=10"],
-                                  150, watch_factory)
+    rc, err = fly_and_kill_router(out, "v-straight", ["--engine", "realtime", "--set", "duration_s=10", *extra],
+                                  150, watch_factory, first="1,2" if extra else 1)
     assert rc == 0, err
     m = metrics(out)
     check_failover(m)
@@ -91,14 +96,17 @@ def test_realtime_run_survives_a_kill_9_of_one_router(tmp_path: Path, watch_fact
 
 
 @pytest.mark.timeout(240)
-def test_lockstep_run_through_a_router_failover_is_the_inprocess_run(tmp_path: Path, watch_factory: Any,
-                                                                      no_orphans: None) -> None:
+@pytest.mark.parametrize("extra", [(), ("--agents-per-process", "2", "--wire", "batched")],
+                         ids=["per-uav", "composed-batched"])
+def test_lockstep_run_through_a_router_failover_is_the_inprocess_run(extra: tuple[str, ...], tmp_path: Path,
+                                                                      watch_factory: Any, no_orphans: None) -> None:
     """Lockstep continues exactly: a tick or a state lost in the dying router is asked for
-    again (docs/PROTOCOL.md, "Several routers"), so timeseries.csv is the in-process one."""
+    again (docs/PROTOCOL.md, "Several routers"), so timeseries.csv is the in-process one;
+    also with composed agents stepping as one batch on the batched wire."""
     ref, _ = inprocess_timeseries(tmp_path, "v-straight", ["duration_s=16"])
     out = tmp_path / "run"
-    rc, err = fly_and_kill_router(out, "v-straight", ["--engine", "lockstep", "--set", "duration_s=16"],
-                                  400, watch_factory)
+    rc, err = fly_and_kill_router(out, "v-straight", ["--engine", "lockstep", "--set", "duration_s=16", *extra],
+                                  400, watch_factory, first="1,2" if extra else 1)
     assert rc == 0, err
     check_failover(metrics(out))
     assert_same_timeseries(ref, out / "timeseries.csv")
