@@ -9,7 +9,8 @@ Cases, each with two routers (router-2 connected to router-1):
 - ``cut`` (root and ``ip netns``): the same across namespaces as deploy/netns.sh builds
   them (router-1, router-2 and the clients on three hosts), router-1's link cut
   (``ip link set eth0 down``), with the settings ``swarm run --routers 2`` uses (router
-  lease 1 s, a client's open timeout 1 s);
+  and client lease 1 s, a client's open timeout 1 s), and beside it the clients on
+  zenoh's default lease (10 s), the baseline;
 - ``swarm``: ``swarm run v-straight --engine realtime --routers 2`` (secured), ``kill -9``
   of router-1 mid-run: ``metrics.json`` ``runtime.outage`` (the longest token gap the
   world saw, commands missed, the oldest command flown) and the verdict.
@@ -42,6 +43,7 @@ sys.path.insert(0, str(ROOT))
 from swarm.wire.transport import DEFAULT_LEASE_MS, FAILOVER_OPEN_TIMEOUT_MS  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "failover.json"
+ZENOH_LEASE_MS = 10_000  # zenoh's default lease, what a client without one has
 RATE_HZ = 250.0
 N_MSG = 3000  # 12 s at 250 Hz; the router goes at message 250 (1 s)
 
@@ -60,13 +62,14 @@ signal.sigwait({signal.SIGTERM, signal.SIGINT})
 """
 
 CLIENT = """
-import json, sys, time, zenoh
+import json, os, sys, time, zenoh
 role, n, rate, open_ms = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
 c = zenoh.Config()
 c.insert_json5("mode", '"client"')
 c.insert_json5("connect/endpoints", json.dumps(sys.argv[5:]))
 c.insert_json5("scouting/multicast/enabled", "false")
 c.insert_json5("transport/unicast/open_timeout", open_ms)
+c.insert_json5("transport/link/tx/lease", os.environ.get("CLIENT_LEASE_MS", "1000"))
 s = zenoh.open(c)
 if role == "pub":
     pub = s.declare_publisher("bench/failover", congestion_control=zenoh.CongestionControl.BLOCK)
@@ -111,10 +114,12 @@ def gap_of(got: list[tuple[float, int]], event_t: float) -> dict[str, float]:
 
 
 def _one(prefix: list[list[str]], eps: tuple[str, str], listen: tuple[str, str], lease_ms: int,
-         open_ms: int, fail: Any) -> dict[str, float]:
+         open_ms: int, fail: Any, client_lease_ms: int = DEFAULT_LEASE_MS) -> dict[str, float]:
     """One trial: routers in ``prefix[0]``, ``prefix[1]`` (command prefixes), clients in
-    ``prefix[2]``; ``fail(r1)`` makes router-1 go; returns :func:`gap_of`."""
+    ``prefix[2]`` with their own lease ``client_lease_ms``; ``fail(r1)`` makes router-1
+    go; returns :func:`gap_of`."""
     py = sys.executable
+    env = {**os.environ, "CLIENT_LEASE_MS": str(int(client_lease_ms))}
     procs: list[subprocess.Popen[str]] = []
     try:
         r1 = subprocess.Popen([*prefix[0], py, "-c", ROUTER, listen[0], str(lease_ms)], stdout=subprocess.PIPE,
@@ -126,11 +131,11 @@ def _one(prefix: list[list[str]], eps: tuple[str, str], listen: tuple[str, str],
         procs.append(r2)
         assert r2.stdout is not None and r2.stdout.readline().startswith("ready")
         sub = subprocess.Popen([*prefix[2], py, "-c", CLIENT, "sub", "0", "0", str(open_ms), eps[1], eps[0]],
-                               stdout=subprocess.PIPE, stdin=subprocess.PIPE, text=True)
+                               stdout=subprocess.PIPE, stdin=subprocess.PIPE, text=True, env=env)
         procs.append(sub)
         assert sub.stdout is not None and sub.stdout.readline().startswith("ready")
         pub = subprocess.Popen([*prefix[2], py, "-c", CLIENT, "pub", str(N_MSG), str(RATE_HZ), str(open_ms),
-                                eps[0], eps[1]], stdout=subprocess.PIPE, text=True)
+                                eps[0], eps[1]], stdout=subprocess.PIPE, text=True, env=env)
         procs.append(pub)
         assert pub.stdout is not None and pub.stdout.readline().startswith("go")
         t_fail = time.monotonic()
@@ -158,7 +163,7 @@ def case_kill(trials: int) -> list[dict[str, float]]:
     return out
 
 
-def case_cut(trials: int) -> list[dict[str, float]] | str:
+def case_cut(trials: int, client_lease_ms: int = DEFAULT_LEASE_MS) -> list[dict[str, float]] | str:
     if os.geteuid() != 0 or shutil.which("ip") is None:
         return "needs root and iproute2 (ip netns)"
     from bench.kernel_faults import Net
@@ -173,7 +178,7 @@ def case_cut(trials: int) -> list[dict[str, float]] | str:
             out.append(_one(ns, eps, ("tcp/0.0.0.0:7447", "tcp/0.0.0.0:7447"), DEFAULT_LEASE_MS,
                             FAILOVER_OPEN_TIMEOUT_MS,
                             lambda r: subprocess.run(["ip", "-n", net.host(0), "link", "set", "eth0", "down"],
-                                                     check=True)))
+                                                     check=True), client_lease_ms))
             net.teardown()
     finally:
         net.teardown()
@@ -241,6 +246,7 @@ def main() -> int:
         res["kill"] = case_kill(a.trials)
     if "cut" in cases:
         res["cut"] = case_cut(a.trials)
+        res["cut_zenoh_lease"] = case_cut(a.trials, ZENOH_LEASE_MS)  # the baseline: clients on zenoh's lease
     if "swarm" in cases:
         res["swarm"] = case_swarm(a.swarm_trials)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
@@ -248,7 +254,8 @@ def main() -> int:
     print(f"| case | trials | longest silence at the subscriber, ms | back after the event, ms | "
           f"messages lost of {N_MSG} |")
     print("| --- | --- | --- | --- | --- |")
-    for name, what in (("kill", "kill -9 of router-1"), ("cut", "router-1's link cut (netns)")):
+    for name, what in (("kill", "kill -9 of router-1"), ("cut", "router-1's link cut (netns)"),
+                       ("cut_zenoh_lease", "the same, clients on zenoh's 10 s lease (baseline)")):
         rows = res.get(name)
         if isinstance(rows, str):
             print(f"| {what} | - | {rows} | | |")

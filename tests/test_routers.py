@@ -136,3 +136,21 @@ def test_bad_router_counts_are_one_line_and_exit_2(args: list[str], what: str, t
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and what in lines[0] and "Traceback" not in p.stderr, p.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_a_client_of_several_routers_has_a_short_lease_and_open_timeout() -> None:
+    """A client given several routers notices a cut one after its own lease, and gives an
+    unanswering one a second before the next (bench/bench_failover.py: back after 2.0 s,
+    4.3 s with zenoh's 10 s lease); a client of one router keeps zenoh's."""
+    import json
+
+    from swarm.wire.transport import DEFAULT_LEASE_MS, FAILOVER_OPEN_TIMEOUT_MS, session_config
+
+    two = session_config(connect=["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"])
+    assert json.loads(two.get_json("transport/link/tx/lease")) == DEFAULT_LEASE_MS
+    assert json.loads(two.get_json("transport/unicast/open_timeout")) == FAILOVER_OPEN_TIMEOUT_MS
+    one = session_config(connect=["tcp/127.0.0.1:7447"])
+    assert json.loads(one.get_json("transport/link/tx/lease")) == 10_000  # zenoh's default
+    assert json.loads(one.get_json("transport/unicast/open_timeout")) == 10_000
+    own = session_config(connect=["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"], lease_ms=3000)
+    assert json.loads(own.get_json("transport/link/tx/lease")) == 3000  # one given wins

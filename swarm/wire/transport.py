@@ -98,12 +98,16 @@ def session_config(*, mode: str = "client", connect: Sequence[str] = (),
     # flood of large payloads cost it +20 to +36 MiB); the swarm's messages are small and
     # cross TCP or TLS anyway (docs/PROTOCOL.md, "Sessions")
     c.insert_json5("transport/shared_memory/enabled", "false")
+    if mode == "client" and len(connect) > 1:
+        # several routers: a router whose link is cut closes nothing. The client notices
+        # it after its own lease (back on the next router after 2.0 s with 1 s, 4.3 s with
+        # zenoh's 10 s: bench/bench_failover.py), and a router that does not answer is
+        # given up after this and the next one tried (zenoh: 10 s)
+        if lease_ms is None:
+            lease_ms = DEFAULT_LEASE_MS
+        c.insert_json5("transport/unicast/open_timeout", json.dumps(FAILOVER_OPEN_TIMEOUT_MS))
     if lease_ms is not None:
         c.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
-    if mode == "client" and len(connect) > 1:
-        # several routers: a router whose link is cut does not refuse a connection, it
-        # does not answer; give up on it after this and try the next (zenoh: 10 s)
-        c.insert_json5("transport/unicast/open_timeout", json.dumps(FAILOVER_OPEN_TIMEOUT_MS))
     if connect_timeout_ms is not None:
         c.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
     return c
