@@ -395,3 +395,35 @@ def test_composed_agents_stepping_as_one_batch_equal_inprocess_bit_for_bit(name:
     assert bus.cores and all(nd.shared for c in bus.cores for nd in c.nodes)
     w = bus.fly()
     same_as_inprocess(s, w)
+
+
+def test_a_token_back_within_the_grace_is_an_outage_one_that_stays_away_a_lost_uav() -> None:
+    """Several routers (a token grace of 2 s): a token that goes and comes back 10 ms later
+    (a client failing over) is recorded as an outage and the UAV flies on; one that stays
+    away is a lost UAV once the grace is over, not before; without a grace it is lost at
+    once."""
+    s = load_scenario("v-straight", ["duration_s=20.0"])
+    f = s.flight_formation
+    w = WorldNode(s, f, "mem", Engine.REALTIME, token_grace_s=2.0)
+    for uid in f.ids:
+        w.on_alive(uid, True, now=0.0)
+    w.poll(0.0)
+    assert w.ticking
+    w.on_alive(3, False, now=1.0)
+    assert w.timer() is not None and w.timer() <= 3.0 and not w.ledger.lost
+    w.on_alive(3, True, now=1.01)
+    assert not w.ledger.lost and [o["uav"] for o in w.outages] == [3]
+    assert w.outages[0]["token_gap_ms"] == pytest.approx(10.0)
+    w.on_alive(4, False, now=2.0)
+    w.poll(3.9)
+    assert 4 not in w.ledger.lost  # within the grace
+    w.poll(4.0)
+    assert 4 in w.ledger.lost and 3 not in w.ledger.lost
+    stats = w.outage_stats()
+    assert stats["token_grace_s"] == 2.0 and stats["reconnect_ms_max"] == pytest.approx(10.0)
+    at_once = WorldNode(s, f, "mem", Engine.REALTIME)
+    for uid in f.ids:
+        at_once.on_alive(uid, True, now=0.0)
+    at_once.poll(0.0)
+    at_once.on_alive(3, False, now=1.0)
+    assert 3 in at_once.ledger.lost and not at_once.outages

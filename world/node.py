@@ -282,10 +282,11 @@ class WorldNode:
                 return True
             self._mark_lost(uid, now)
             return True
-        if self.token_grace_s > 0.0 and self.finished_ticks and uid not in self._left:
-            self._gone.setdefault(uid, (now, self.sim.t))
         if self.finished_ticks:  # its report may still be on its way (tokens overtake data)
-            self._left.setdefault(uid, now)
+            if self.token_grace_s > 0.0:  # it left if not back within the grace (poll)
+                self._gone.setdefault(uid, (now, self.sim.t))
+            else:
+                self._left.setdefault(uid, now)
         return False
 
     def on_launcher_reply(self, op: str, uid: int, ok: bool, *, now: float) -> bool:
@@ -550,8 +551,8 @@ class WorldNode:
         return False
 
     def _expire_gone(self, now: float) -> None:
-        """Tokens gone for longer than the grace: their UAVs are lost (as of when the token
-        went); after the last tick, an agent that left."""
+        """Tokens gone for longer than the grace: their UAVs are lost now; after the last
+        tick, an agent that left when its token went."""
         for uid, (since, _t) in sorted(self._gone.items()):
             if now - since < self.token_grace_s:
                 continue

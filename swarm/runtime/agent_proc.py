@@ -69,8 +69,7 @@ class AgentShell:
         self.exit_reason = ""
         self.world_id: str | None = None  # the session id of the world whose config it flies
         self._world_timer: asyncio.TimerHandle | None = None  # leaving, unless the world is back
-        self._world_gone_at = 0.0
-        self.world_outages_ms: list[float] = []  # the world's token gone and back, ms
+        self._world_gone_at = 0.0  # loop time at which the world's token went
         self._pub_cmd: Any = None
         self._pub_state: Any = None
         self._pub_report: Any = None
@@ -147,9 +146,8 @@ class AgentShell:
         if self._world_timer is not None:
             self._world_timer.cancel()
             self._world_timer = None
-            self.world_outages_ms.append(1e3 * (self.loop.time() - self._world_gone_at))
             log.warning("the world's token is back after %.1f ms (a router failover?)",
-                        self.world_outages_ms[-1])
+                        1e3 * (self.loop.time() - self._world_gone_at))
 
     def _leave(self, reason: str) -> None:
         self._world_timer = None

@@ -126,11 +126,14 @@ class Launch:
     async def _reap(self, child: Child) -> None:
         child.rc = await child.proc.wait()
         child.ended_at = asyncio.get_running_loop().time()
-        if child.role == "router" and not child.stopped and any(
-                c.role == "router" and c.running for c in self.children):
+        if child.role == "router" and not child.stopped and self._another_router(child):
             log.warning("%s %s: the mesh fails over to the other routers", child.name,
                         describe_exit(child.rc))
         self.changed.set()
+
+    def _another_router(self, c: Child) -> bool:
+        """Another router than ``c`` serves the mesh (or did, until we stopped it)."""
+        return any(o.role == "router" and o is not c and (o.running or o.stopped) for o in self.children)
 
     def on_alive(self, key: str, alive: bool) -> None:
         who = Keys(self.run).parse_alive(key)
@@ -218,17 +221,15 @@ class Launch:
                 continue
             if c.role == "agent" and c.rc in _KILLED:
                 continue
-            if c.role == "router" and any(o.role == "router" and o is not c and (o.running or o.stopped)
-                                          for o in self.children):
+            if c.role == "router" and self._another_router(c):
                 continue  # several routers, another one served on: the mesh failed over (metrics.json)
             return c
         return None
 
     def routers_lost(self, started_at: float) -> list[dict[str, Any]]:
         """The routers that ended while the run went on (metrics.json ``routers``)."""
-        return [{"name": c.name, "exit": describe_exit(c.rc),
-                 "after_s": round(c.ended_at - started_at, 3) if c.ended_at is not None else None}
-                for c in self.children if c.role == "router" and c.rc is not None and not c.stopped]
+        return [{"name": c.name, "exit": describe_exit(c.rc), "after_s": round(c.ended_at - started_at, 3)}
+                for c in self.children if c.role == "router" and c.ended_at is not None and not c.stopped]
 
     async def stop(self, children: list[Child] | None = None) -> None:
         """SIGTERM each running child's group, SIGKILL after the grace period."""
