@@ -51,6 +51,7 @@ from swarm.core.config import Scenario, apply_overrides, load_scenario_data, sce
 from swarm.core.enums import ENGINES, Engine
 from swarm.core.errors import ConfigError, SwarmError
 from swarm.core.formation import read_toml
+from swarm.engines.multirun import DEFAULT_BATCH
 from swarm.output.results import summarize, write_results
 from swarm.output.rundir import probe_dir
 from swarm.run import run
@@ -182,6 +183,56 @@ def execute(spec: dict[str, Any], scenario: Scenario | None = None) -> dict[str,
     return out
 
 
+def execute_batch(specs: list[dict[str, Any]], scenarios: list[Scenario], remote: bool = False
+                  ) -> list[dict[str, Any]]:
+    """Run several grid points of one batch key as one batch of runs
+    (:func:`swarm.engines.multirun.run_batch`; each row is the one :func:`execute` gives
+    it) and return their stored results. ``remote``: on a Dask worker (the results say
+    which one)."""
+    from swarm.engines.multirun import run_batch
+    from swarm.output.rundir import metrics_document
+
+    results = run_batch(scenarios)
+    outs = []
+    for spec, r in zip(specs, results, strict=True):
+        out = {"spec": spec, "row": summarize(spec, metrics_document(r)), "batch": len(specs)}
+        if remote:
+            from swarm.cluster import worker_address
+
+            out["worker"], out["worker_pid"] = worker_address(), os.getpid()
+        outs.append(out)
+    return outs
+
+
+def plan_units(todo: list[dict[str, Any]], batch: int, slots: int) -> list[list[dict[str, Any]]]:
+    """The units of work of a sweep: runs that can share a batch
+    (:func:`swarm.engines.multirun.batch_key`, in-process engine only) in batches of at
+    most ``batch`` (fewer, of equal size, so that ``slots`` units can be in flight: every
+    worker has work), every other run alone; in the order of ``todo`` (by first run)."""
+    if batch <= 1:
+        return [[spec] for spec in todo]
+    from swarm.engines.multirun import batch_key
+
+    groups: dict[str, list[dict[str, Any]]] = {}
+    units: list[list[dict[str, Any]]] = []
+    for spec in todo:
+        key = batch_key(scenario_for(spec)) if spec["engine"] == str(Engine.INPROC) else None
+        if key is None:
+            units.append([spec])
+        else:
+            if key not in groups:
+                groups[key] = []
+                units.append(groups[key])  # placed where its first run is
+            groups[key].append(spec)
+    size = max(1, min(batch, math.ceil(len(todo) / max(1, slots))))
+    out: list[list[dict[str, Any]]] = []
+    for u in units:
+        n = math.ceil(len(u) / size)
+        step = math.ceil(len(u) / n)
+        out.extend(u[i:i + step] for i in range(0, len(u), step))
+    return out
+
+
 def _row(spec: dict[str, Any], s: Scenario) -> dict[str, Any]:
     """Fly one run of a sweep (nothing written) and summarize it as its results.csv row."""
     return summarize(spec, run(s, Engine(spec["engine"]), None, argv=["experiment"]).doc)
@@ -220,9 +271,12 @@ def _init_worker() -> None:
 
 
 def run_experiment(exp: Experiment, out: Path, jobs: int = 2, progress: bool = True,
-                   figures: bool = True, cluster: ClusterSpec | None = None) -> Path:
+                   figures: bool = True, cluster: ClusterSpec | None = None,
+                   batch: int = DEFAULT_BATCH) -> Path:
     """Run (or resume) an experiment into ``out`` on a local pool of ``jobs`` processes, or
-    on a Dask ``cluster`` (:mod:`swarm.cluster`); returns the path of results.csv."""
+    on a Dask ``cluster`` (:mod:`swarm.cluster`); returns the path of results.csv.
+    ``batch``: at most this many compatible in-process runs are stepped as one batch
+    (:mod:`swarm.engines.multirun`; 1: one run at a time). The results are the same."""
     out = Path(out)
     rundir = out / "runs"
     specs = exp.runs()
@@ -242,7 +296,7 @@ def run_experiment(exp: Experiment, out: Path, jobs: int = 2, progress: bool = T
             bar = stack.enter_context(tqdm(total=len(specs), initial=len(specs) - len(todo), desc=exp.name,
                                            unit="run", disable=not progress, file=sys.stderr,
                                            dynamic_ncols=True))
-            _sweep(pool, slots, remote, todo, rundir, bar, failures)
+            _sweep(pool, slots, remote, plan_units(todo, batch, slots()), rundir, bar, failures)
     rows = []
     for spec in specs:
         p = rundir / f"{spec['run_id']}.json"
@@ -278,33 +332,40 @@ def _pool(cluster: ClusterSpec | None, jobs: int) -> Iterator[tuple[Executor, Ca
     pool.shutdown(wait=True)
 
 
-def _sweep(pool: Executor, slots: Callable[[], int], remote: bool, todo: list[dict[str, Any]],
+def _sweep(pool: Executor, slots: Callable[[], int], remote: bool, units: list[list[dict[str, Any]]],
            rundir: Path, bar: tqdm, failures: list[str]) -> None:  # type: ignore[type-arg]
-    """Keep ``slots()`` runs in flight; store each finished one atomically as it completes
-    (on Ctrl-C the outstanding ones are cancelled: every finished run is kept)."""
-    pending: dict[Future[dict[str, Any]], dict[str, Any]] = {}
-    it = iter(todo)
+    """Keep ``slots()`` units (a run, or a batch of runs) in flight; store each finished run
+    atomically as its unit completes (on Ctrl-C the outstanding ones are cancelled: every
+    finished run is kept)."""
+    pending: dict[Future[Any], list[dict[str, Any]]] = {}
+    it = iter(units)
 
-    def submit(spec: dict[str, Any]) -> None:
-        fut = pool.submit(execute, spec, scenario_for(spec)) if remote else pool.submit(execute, spec)
-        pending[fut] = spec
+    def submit(unit: list[dict[str, Any]]) -> None:
+        if len(unit) > 1:
+            fut = pool.submit(execute_batch, unit, [scenario_for(spec) for spec in unit], remote)
+        elif remote:
+            fut = pool.submit(execute, unit[0], scenario_for(unit[0]))
+        else:
+            fut = pool.submit(execute, unit[0])
+        pending[fut] = unit
 
     try:
-        for spec in itertools.islice(it, slots()):
-            submit(spec)
+        for unit in itertools.islice(it, slots()):
+            submit(unit)
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
-                spec = pending.pop(fut)
+                unit = pending.pop(fut)
                 try:
                     res = fut.result()
-                except Exception as e:  # a failed run is reported, the sweep goes on
-                    failures.append(f"{spec['run_id']}: {type(e).__name__}: {e}")
+                except Exception as e:  # a failed run (or batch) is reported, the sweep goes on
+                    failures.extend(f"{spec['run_id']}: {type(e).__name__}: {e}" for spec in unit)
                 else:
-                    _store(rundir / f"{spec['run_id']}.json", res)
-                bar.update(1)
-            for spec in itertools.islice(it, max(0, slots() - len(pending))):
-                submit(spec)
+                    for r in res if len(unit) > 1 else [res]:
+                        _store(rundir / f"{r['spec']['run_id']}.json", r)
+                bar.update(len(unit))
+            for unit in itertools.islice(it, max(0, slots() - len(pending))):
+                submit(unit)
     except BaseException:
         for fut in pending:
             fut.cancel()
@@ -318,6 +379,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         raise ConfigError(str(out), "--out", "exists and is not a directory")
     if args.jobs < 1:
         raise ConfigError("--jobs", "", f"must be >= 1, got {args.jobs}")
+    if args.batch < 1:
+        raise ConfigError("--batch", "", f"must be >= 1, got {args.batch}")
     if args.cluster_timeout_s <= 0:
         raise ConfigError("--cluster-timeout-s", "", f"must be > 0, got {args.cluster_timeout_s:g}")
     if args.cluster_min_workers < 1:
@@ -334,7 +397,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
           f"engine {exp.engine}, {where} -> {out}", file=sys.stderr)
     try:
         path = run_experiment(exp, Path(out), jobs=args.jobs, progress=not args.no_progress,
-                              figures=not args.no_figures, cluster=cluster)
+                              figures=not args.no_figures, cluster=cluster, batch=args.batch)
     except KeyboardInterrupt:
         done = len(list((out / "runs").glob("*.json"))) if (out / "runs").is_dir() else 0
         print(f"swarm: interrupted (Ctrl-C): every run in flight cancelled; {done} finished "
@@ -363,6 +426,9 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--cluster-min-workers", type=int, default=1, metavar="N",
                    help="wait for N workers on the scheduler before submitting runs (default 1)")
     p.add_argument("--engine", choices=ENGINES, default=None)
+    p.add_argument("--batch", type=int, default=DEFAULT_BATCH, metavar="R",
+                   help=f"step at most R compatible in-process runs as one vectorized batch (default "
+                        f"{DEFAULT_BATCH}; 1: one run at a time); the results are the same")
     p.add_argument("--out", type=Path, default=None, help="output directory (resumable)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--no-figures", action="store_true")

@@ -14,6 +14,8 @@ import numpy as np
 from swarm.core.formation import Formation
 from swarm.core.geometry import Array
 
+_PER_UAV = ("x", "y", "psi", "mode", "slot", "target", "a_m", "clearance", "cmd", "age", "safety")
+
 
 @dataclass
 class Recorder:
@@ -74,11 +76,20 @@ class Recorder:
             self.safety[k] = safety
         self.k = k + 1
 
+    def columns(self, lo: int, hi: int) -> Recorder:
+        """A recording of UAVs ``lo`` to ``hi - 1`` alone (a copy): one run of a batch of
+        runs (:mod:`swarm.engines.multirun`)."""
+        out = object.__new__(Recorder)
+        out.n_ticks, out.n, out.dt_s, out.k = self.n_ticks, hi - lo, self.dt_s, self.k
+        out.t = self.t.copy()
+        for name in _PER_UAV:
+            setattr(out, name, np.ascontiguousarray(getattr(self, name)[:, lo:hi]))
+        return out
+
     def trim(self) -> None:
         """Drop unrecorded ticks (a run that ended early)."""
         k = self.k
-        for name in ("t", "x", "y", "psi", "mode", "slot", "target", "a_m", "clearance", "cmd", "age",
-                     "safety"):
+        for name in ("t", *_PER_UAV):
             setattr(self, name, getattr(self, name)[:k])
         self.n_ticks = k
 

@@ -17,9 +17,13 @@ from swarm.core.agent.safety import Neighbors
 from swarm.core.config import Scenario
 from swarm.core.enums import Engine
 from swarm.core.errors import check_interrupted
+from swarm.core.formation import Formation
+from swarm.core.obstacles import ObstacleMotion
 from swarm.engines.bus import DirectBus, FaultBus
 from world.ledger import RunLedger
 from world.metrics import compute_metrics
+from world.recorder import Recorder
+from world.resilience import Resilience
 from world.result import RunResult
 from world.sim import WorldSim
 from world.tick import Ticker
@@ -84,14 +88,20 @@ def run_inprocess(s: Scenario, *, record: bool = True,
         ledger.add_link_counters(bus.counters())  # type: ignore[union-attr]
         if bus.rejected:  # corrupted copies that no longer decode
             ledger.reject("state", bus.rejected)
-    rec = sim.recorder
+    return finish_run(s, f, sim.recorder, ledger, sim.n_ticks, sim.motion, res)
+
+
+def finish_run(s: Scenario, f: Formation, rec: Recorder | None, ledger: RunLedger, n_ticks: int,
+               motion: ObstacleMotion, res: Resilience | None) -> RunResult:
+    """A run's result from its recording and ledger (also one run of a batch of runs,
+    :mod:`swarm.engines.multirun`): metrics, verdict, the ledger's keys, re-parenting."""
     metrics = compute_metrics(rec, f, d_safe_m=s.avoidance.d_safe_m, cfg=s.metrics, safety=s.safety.enabled,
                               radius_m=s.uav_radius_m) if rec is not None else {}
-    extra = {"verdict": verdict(Evidence(ledger.ids, sim.n_ticks, lost=list(ledger.lost_log),
+    extra = {"verdict": verdict(Evidence(ledger.ids, n_ticks, lost=list(ledger.lost_log),
                                          killed=set(ledger.killed)), s.verdict),
-             **ledger.extra(s.dt_s, sim.n_ticks, faulted=fc is not None)}
-    if res.log:
+             **ledger.extra(s.dt_s, n_ticks, faulted=s.faults is not None)}
+    if res is not None and res.log:
         extra["reparenting"] = res.extra(rec.t if rec is not None else None,
                                          rec.deviation if rec is not None else None,
                                          s.metrics.converged_m)
-    return RunResult(s, f, rec, metrics, str(Engine.INPROC), sim.motion.to_dicts(), extra)
+    return RunResult(s, f, rec, metrics, str(Engine.INPROC), motion.to_dicts(), extra)

@@ -41,7 +41,7 @@ from swarm.core.formation import Formation, Links
 from swarm.core.geometry import Array, as_selector
 from swarm.core.messages import StateMsg
 from swarm.core.obstacles import ObstacleSet
-from swarm.core.trajectory import Trajectory, from_config
+from swarm.core.trajectory import Reference, Trajectory, from_config
 
 # 0-d arrays: numpy combines them with arrays faster than Python floats
 _PI = np.array(np.pi)
@@ -149,7 +149,7 @@ class AgentBatch:
     """
 
     def __init__(self, formation: Formation, members: Sequence[int], params: AgentParams,
-                 trajectory: Trajectory | None) -> None:
+                 trajectory: Trajectory | None, *, roots: Sequence[int] | None = None) -> None:
         f = formation
         self.formation = f
         self.members = np.asarray(members, dtype=int)
@@ -159,7 +159,9 @@ class AgentBatch:
         n = m.size
         self.n = n
         self.ids = np.asarray(f.ids)[m]
-        self.is_root = m == f.root
+        # ``roots``: the formation indices that fly the trajectory (default the formation's
+        # root; several for a batch of runs, :mod:`swarm.engines.multirun`)
+        self.is_root = m == f.root if roots is None else np.isin(m, np.asarray(roots, dtype=int))
         self.is_follower = ~self.is_root
         if self.is_root.any() and trajectory is None:
             raise ValueError("the root leader needs a trajectory")
@@ -195,6 +197,7 @@ class AgentBatch:
         n = self.n
         self._k = _Consts.of(self)
         self._roots = [int(i) for i in np.flatnonzero(self.is_root)]
+        self._root_rows = np.array(self._roots, dtype=np.int64)
         self._fol = as_selector(np.flatnonzero(self.is_follower), n)
         self._n_fol = int(np.count_nonzero(self.is_follower))
         # every row follows one leader (the root's rows: itself): see _reference
@@ -318,13 +321,25 @@ class AgentBatch:
             u[waiting] = 0.0
             mode[waiting] = int(Mode.WAITING)
             a_m[waiting] = 0.0
-        for i in self._roots:  # the follower law ran on the root's rows too: undo it
-            self.xi[i] = 0.0
-            self.dy_cmd[i] = self.dy_nom[i]
-            self.avoiding[i] = False
-            mode[i] = int(Mode.LEADER)
-            a_m[i] = 0.0
-            self._step_root(i, target, u, now)
+        if self._roots:  # the reference of this tick, the same for every root row
+            assert self.trajectory is not None
+            ref = self.trajectory.reference(now)
+        if len(self._roots) > 1 and not self._root_shift:  # a batch of runs: R roots at once
+            rr = self._root_rows
+            self.xi[rr] = 0.0
+            self.dy_cmd[rr] = self.dy_nom[rr]
+            self.avoiding[rr] = False
+            mode[rr] = int(Mode.LEADER)
+            a_m[rr] = 0.0
+            self._step_roots(rr, target, u, ref)
+        else:
+            for i in self._roots:  # the follower law ran on the root's rows too: undo it
+                self.xi[i] = 0.0
+                self.dy_cmd[i] = self.dy_nom[i]
+                self.avoiding[i] = False
+                mode[i] = int(Mode.LEADER)
+                a_m[i] = 0.0
+                self._step_root(i, target, u, ref)
         self.mode = mode
         self.a_m = a_m
         safety = None
@@ -334,11 +349,10 @@ class AgentBatch:
                                        self._own_trig)
         return StepOutput(u, mode, a_m, target, self.dy_cmd.copy(), age_s, stale, safety)
 
-    def _step_root(self, i: int, target: Array, u: Array, now: float) -> None:
-        """The root tracks its reference trajectory (scalar arithmetic: one UAV)."""
-        assert self.trajectory is not None
+    def _step_root(self, i: int, target: Array, u: Array, r: Reference) -> None:
+        """The root tracks its reference trajectory ``r`` at this tick (scalar arithmetic:
+        one UAV; several roots of a batch of runs share ``r``)."""
         cc = self.params.control
-        r = self.trajectory.reference(now)
         rpx, rpy = r.p.tolist()
         rvx, rvy = r.v.tolist()
         shift = self._root_shift.get(i)
@@ -358,6 +372,25 @@ class AgentBatch:
                 _clip(vfy - cc.kp * eby, -cc.vy_max_mps, cc.vy_max_mps),
                 _clip(w, -cc.w_max_radps, cc.w_max_radps))
         target[i] = (rpx, rpy)
+
+    def _step_roots(self, rows: np.ndarray, target: Array, u: Array, r: Reference) -> None:
+        """:meth:`_step_root` on several root rows at once (none shifted), with its very
+        operations, in its order, elementwise: the same bits (tests/test_multirun.py)."""
+        cc = self.params.control
+        rpx, rpy = r.p.tolist()
+        rvx, rvy = r.v.tolist()
+        psi = self.psi[rows]
+        ang = psi.tolist()
+        c = np.array([math.cos(v) for v in ang])  # math's, as the scalar law's
+        s = np.array([math.sin(v) for v in ang])
+        ex, ey = self.p[rows, 0] - rpx, self.p[rows, 1] - rpy
+        ebx, eby = c * ex + s * ey, -s * ex + c * ey
+        vfx, vfy = c * rvx + s * rvy, -s * rvx + c * rvy
+        w = r.w + cc.kpsi * ((r.psi - psi + math.pi) % (2.0 * math.pi) - math.pi)
+        u[rows, 0] = _clip_v(vfx - cc.kp * ebx, cc.vx_min_mps, cc.vx_max_mps)
+        u[rows, 1] = _clip_v(vfy - cc.kp * eby, -cc.vy_max_mps, cc.vy_max_mps)
+        u[rows, 2] = _clip_v(w, -cc.w_max_radps, cc.w_max_radps)
+        target[rows] = (rpx, rpy)
 
     def _reference(self, pred: tuple[Array, Array] | None = None
                    ) -> tuple[Array, Array, Array, Array, Array, Array]:
@@ -497,3 +530,8 @@ def _away_from_zero(d: Array) -> Array:
 
 def _clip(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
+
+
+def _clip_v(v: Array, lo: float, hi: float) -> Array:
+    """:func:`_clip` elementwise (NaN and signed zeros as it treats them)."""
+    return np.where(v < lo, lo, np.where(v > hi, hi, v))

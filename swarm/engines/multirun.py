@@ -1,0 +1,278 @@
+"""Many runs in one batch: R runs of one formation stepped as one vectorized world.
+
+A sweep's runs that fly the same formation, for the same time, on the same step, past
+the same obstacles, with the same leader path and agent parameters (:func:`batch_key`)
+differ only in their seed (the initial state), ``[init]``, ``[metrics]``, ``[verdict]``
+and their link faults. :func:`run_batch` flies R of them as one formation of R x N UAVs
+(the R copies are disjoint: no UAV follows, senses or is sensed by one of another run),
+with one :class:`~swarm.core.agent.AgentBatch` whose R root rows fly the trajectory, one
+world step, and the fault layer vectorized over the R runs' links
+(:class:`faults.vector.LinkArrays`). Every per-UAV operation is elementwise, so each
+run's recording, metrics and ``metrics.json`` are bit for bit those of its own
+in-process run (:func:`swarm.engines.inproc.run_inprocess`; tests/test_multirun.py).
+
+The tick is the in-process engine's (docs/ALGORITHM.md §9): own state, sensing, the
+leader states due, the step, the states sent, the record, the world's step. A run the
+batch cannot fly exactly (the safety filter, process faults, payload corruption,
+head-of-line stalls: :func:`unbatchable`) is flown alone by the in-process engine.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from faults.layer import FaultLayer
+from faults.vector import Copies, LinkArrays, round_of, unsupported
+from swarm.core.agent import AgentBatch
+from swarm.core.agent.batch import AgentParams
+from swarm.core.agent.leaders import LeaderCache
+from swarm.core.config import Scenario
+from swarm.core.errors import check_interrupted
+from swarm.core.formation import Formation
+from swarm.core.geometry import Array
+from swarm.core.trajectory import from_config
+from swarm.engines.bus import DirectBus
+from swarm.engines.inproc import PROGRESS_EVERY, finish_run
+from world.ledger import RunLedger
+from world.recorder import Recorder
+from world.result import RunResult
+from world.sim import WorldSim, initial_state
+
+DEFAULT_BATCH = 48  # runs a batch holds at most (swarm experiment --batch)
+
+
+def unbatchable(s: Scenario) -> str | None:
+    """Why ``s`` cannot be flown in a batch of runs (None: it can)."""
+    if s.safety.enabled:
+        return "the safety filter (it senses the other UAVs of its own run)"
+    return unsupported(s.faults)
+
+
+def batch_key(s: Scenario) -> str | None:
+    """Runs with equal keys can share a batch; None for a run that cannot be batched.
+
+    The key holds what the batch shares: the formation, time and step, the leader path,
+    the obstacles, the agent's parameters (control, avoidance, delay compensation and the
+    stale limit) and whether there is a fault layer at all."""
+    if unbatchable(s) is not None:
+        return None
+    f = s.flight_formation
+    fc = s.faults
+    agent = AgentParams.for_scenario(s)
+    return repr((f.to_toml_dict(), f.root, s.duration_s, s.dt_s, s.leader, s.obstacle, agent,
+                 s.resilience, fc is None))
+
+
+class _Union:
+    """The R copies of formation ``f`` as one formation of R x N UAVs (run r's UAV i is
+    row r N + i; ids 1..R N)."""
+
+    def __init__(self, f: Formation, R: int) -> None:
+        n = f.n
+        self.f, self.R, self.n = f, R, n
+        off = np.arange(R) * n
+        ids = tuple(range(1, R * n + 1))
+        idx = {uid: i for i, uid in enumerate(f.ids)}
+        leaders = tuple(tuple(ids[r * n + idx[u]] for u in f.leaders[i]) for r in range(R) for i in range(n))
+        self.formation = Formation(
+            name=f.name, ids=ids, slots=np.tile(f.slots, (R, 1)), leaders=leaders, constraint=f.constraint * R,
+            root=f.root, leader_idx=(f.leader_idx[None] + off[:, None, None]).reshape(R * n, 2),
+            n_leaders=np.tile(f.n_leaders, R), lam=np.tile(f.lam, R), dx_a=np.tile(f.dx_a, R),
+            dx_b=np.tile(f.dx_b, R), dy=np.tile(f.dy, R), layer=np.tile(f.layer, R), source=f.source)
+        self.roots = off + f.root
+        # every run's links in formation order, as union rows (sender, receiver)
+        self.links = [(r, r * n + j, r * n + i) for r in range(R) for j, i in f.links]
+
+
+class _FaultLinks:
+    """The leader-state links of R runs through :class:`LinkArrays`: the bulk form of
+    :class:`swarm.engines.bus.FaultBus` (same times, same order, same values)."""
+
+    def __init__(self, u: _Union, scenarios: Sequence[Scenario]) -> None:
+        f = u.f
+        ids = f.ids
+        self.u = u
+        layers = [FaultLayer.for_formation(s.faults, f, s.seed) for s in scenarios]  # type: ignore[arg-type]
+        n = u.n
+        spec = [(r, ids[snd - r * n], ids[rcv - r * n]) for r, snd, rcv in u.links]
+        self.arrays = LinkArrays(layers, spec, scenarios[0].dt_s)
+        self.snd = np.array([snd for _, snd, _ in u.links], dtype=np.int64)
+        self.run = np.array([r for r, _, _ in u.links], dtype=np.int64)
+        self.names = [f"{a}->{b}" for _, a, b in spec]
+        # the cells (row, column) of the leader cache each link writes: the columns of its
+        # receiver whose leader is its sender (both when b == a)
+        li = u.formation.leader_idx
+        rcv = np.array([rcv for _, _, rcv in u.links], dtype=np.int64)
+        self.cell_row = rcv
+        self.col0 = np.where(li[rcv, 0] == self.snd, 0, 1)
+        self.both = (li[rcv, 0] == self.snd) & (li[rcv, 1] == self.snd)
+        self.queue: dict[int, list[Copies]] = {}
+        self.rejected = 0
+
+    def publish(self, k: int, t: float, p: Array, psi: Array, a_m: Array) -> None:
+        s = self.snd
+        c = self.arrays.transmit(k, t, p[s, 0], p[s, 1], psi[s], a_m[s])
+        if not c.link.size:
+            return
+        due = c.due
+        lo = int(due.min())
+        if lo == int(due.max()):
+            self.queue.setdefault(lo, []).append(c)
+            return
+        order = np.argsort(due, kind="stable")  # one gather, then a slice per due tick
+        c = c.take(order)
+        due = c.due
+        cut = np.flatnonzero(due[1:] != due[:-1]) + 1
+        for a, b in zip([0, *cut.tolist()], [*cut.tolist(), due.size], strict=True):
+            self.queue.setdefault(int(due[a]), []).append(c.take(slice(a, b)))
+
+    def deliver(self, k: int, ld: LeaderCache, compensation: bool) -> None:
+        """Hand the copies due at tick ``k`` to the leader cache, as FaultBus.deliver and
+        :meth:`LeaderCache.on_state` do one by one."""
+        parts = self.queue.pop(k, None)
+        if parts is None:
+            return
+        c = Copies.concat(parts)
+        if (len(parts) == 1 and not (c.order & 1).any()) or np.bincount(c.link).max() == 1:
+            # one copy per link (a tick's first copies alone): one round
+            self._round(c, ld, compensation)
+            return
+        perm, rank = round_of(c.link, c.at, c.order)
+        c = c.take(perm)
+        for r in range(int(rank.max()) + 1):
+            self._round(c.take(rank == r), ld, compensation)
+
+    def _round(self, c: Copies, ld: LeaderCache, compensation: bool) -> None:
+        """Copies of distinct links: each cell they reach takes the copy if it is newer."""
+        lk = c.link
+        rows = self.cell_row[lk]
+        cols = self.col0[lk]
+        e = np.arange(lk.size)
+        both = self.both[lk]
+        if both.any():  # one leader in both columns: the copy reaches both cells
+            rows = np.concatenate([rows, rows[both]])
+            cols = np.concatenate([cols, np.ones(int(both.sum()), dtype=cols.dtype)])
+            e = np.concatenate([e, e[both]])
+        newer = ld.seq[rows, cols] < c.seq[e]
+        if not newer.any():
+            return
+        rows, cols, e = rows[newer], cols[newer], e[newer]
+        x, y, psi, t = c.x[e], c.y[e], c.psi[e], c.t_s[e]
+        if compensation:  # LeaderCache.on_state's rates from the held and the new state
+            dt = t - ld.t[rows, cols]
+            ok = ld.have[rows, cols] & np.isfinite(dt) & (dt > 0.0)
+            vx = np.zeros(rows.size)
+            vy = np.zeros(rows.size)
+            w = np.zeros(rows.size)
+            if ok.any():
+                r, cc, d = rows[ok], cols[ok], dt[ok]
+                vx[ok] = (x[ok] - ld.p[cc, r, 0]) / d
+                vy[ok] = (y[ok] - ld.p[cc, r, 1]) / d
+                w[ok] = ((psi[ok] - ld.psi[cc, r] + math.pi) % (2.0 * math.pi) - math.pi) / d
+            ld.v[cols, rows, 0] = vx
+            ld.v[cols, rows, 1] = vy
+            ld.w[cols, rows] = w
+        ld.p[cols, rows, 0] = x
+        ld.p[cols, rows, 1] = y
+        ld.psi[cols, rows] = psi
+        ld.a[cols, rows] = c.a_m[e]
+        ld.t[rows, cols] = t
+        ld.seq[rows, cols] = c.seq[e]
+        ld.have[rows, cols] = True
+        ld.trig_ok = False
+
+    def counters(self, r: int) -> dict[str, dict[str, int]]:
+        sel = np.flatnonzero(self.run == r).tolist()
+        return self.arrays.counters(sel, [self.names[i] for i in sel])
+
+
+def run_batch(scenarios: Sequence[Scenario], *, record: bool = True,
+              progress: Callable[[int, int], None] | None = None) -> list[RunResult]:
+    """Fly ``scenarios`` (equal :func:`batch_key`) as one batch; each run's result is the
+    one :func:`~swarm.engines.inproc.run_inprocess` gives it."""
+    if not scenarios:
+        return []
+    keys = {batch_key(s) for s in scenarios}
+    if None in keys or len(keys) != 1:
+        why = next((unbatchable(s) for s in scenarios if unbatchable(s)), "their batch keys differ")
+        raise ValueError(f"these runs cannot share a batch: {why}")
+    s0 = scenarios[0]
+    f = s0.flight_formation
+    R, n = len(scenarios), f.n
+    u = _Union(f, R)
+    sim = WorldSim(s0, u.formation, record=False)
+    for r, s in enumerate(scenarios):  # each run's own initial state, as WorldSim draws it
+        p, psi = initial_state(s, f, np.random.default_rng(s.seed))
+        sim.p[r * n:(r + 1) * n] = p
+        sim.psi[r * n:(r + 1) * n] = psi
+    params = AgentParams.for_scenario(s0)
+    batch = AgentBatch(u.formation, np.arange(R * n), params, from_config(s0.leader), roots=u.roots)
+    faulted = s0.faults is not None
+    direct = None if faulted else DirectBus(u.formation)
+    links = _FaultLinks(u, scenarios) if faulted else None
+    ledgers = [RunLedger(f) for _ in scenarios]
+    K = sim.n_ticks
+    rec = Recorder(K, R * n, s0.dt_s) if record else None
+    rel = f.rel_slots
+    roots = u.roots
+    slot = np.empty((R, n, 2))
+    follower = np.tile(ledgers[0].follower, R)
+    stale_ticks = np.zeros(R * n, dtype=np.int64)
+    was_stale = np.zeros(R * n, dtype=bool)
+    alive = np.ones(R * n, dtype=bool)
+    for k in range(K):
+        t = sim.t
+        clearance, sensed = sim.sense()
+        trig = sim.heading_trig()
+        batch.on_pose(sim.p, sim.psi, trig)
+        batch.on_obstacles(sim.obstacles, sensed)
+        if links is not None:
+            links.deliver(k, batch.leaders, params.compensation)
+        else:
+            assert direct is not None
+            direct.deliver(batch, t, alive)
+        out = batch.step(now=t)
+        if links is not None:
+            links.publish(k, t, sim.p, sim.psi, out.a_m)
+        else:
+            assert direct is not None
+            direct.publish(k, t, sim.p, sim.psi, out, alive, trig)
+        if out.stale is not None:  # RunLedger.observe_stale, every run at once
+            rows = out.stale.any(axis=1) & follower
+            stale_ticks += rows
+            for i in np.flatnonzero(rows != was_stale).tolist():
+                ledgers[i // n].event(t, f"uav {f.ids[i % n]}: leader link "
+                                      + ("stale" if rows[i] else "fresh again"))
+            was_stale = rows
+        if rec is not None:  # WorldSim.record: the slots from each run's root (nominal_slots)
+            pr = sim.p[roots]
+            cs = [math.cos(v) for v in sim.psi[roots].tolist()]
+            sn = [math.sin(v) for v in sim.psi[roots].tolist()]
+            c = np.array(cs)[:, None]
+            s_ = np.array(sn)[:, None]
+            slot[..., 0] = pr[:, 0, None] + c * rel[:, 0] - s_ * rel[:, 1]
+            slot[..., 1] = pr[:, 1, None] + s_ * rel[:, 0] + c * rel[:, 1]
+            if clearance is None:
+                cm = None
+            else:
+                cm = clearance[:, 0] if clearance.shape[1] == 1 else clearance.min(axis=1)
+            rec.record(t, sim.p, sim.psi, out.mode, slot.reshape(R * n, 2), out.target, out.a_m, cm, out.cmd,
+                       out.age_s, out.safety)
+        sim.advance(out.cmd, trig)
+        if k % PROGRESS_EVERY == 0:
+            check_interrupted()
+            if progress is not None:
+                progress(k, K)
+    results = []
+    motion = sim.motion
+    for r, s in enumerate(scenarios):
+        led = ledgers[r]
+        led.stale_ticks = stale_ticks[r * n:(r + 1) * n].copy()
+        if links is not None:
+            led.add_link_counters(links.counters(r))
+        rr = rec.columns(r * n, (r + 1) * n) if rec is not None else None
+        results.append(finish_run(s, f, rr, led, K, motion, None))
+    return results

@@ -1,0 +1,165 @@
+"""Many runs in one batch (swarm.engines.multirun): each run of a batch is bit for bit its
+own in-process run, with and without the fault layer, and a sweep writes the same
+results.csv batched or not."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from swarm.core.agent import AgentBatch
+from swarm.core.agent.batch import AgentParams
+from swarm.core.trajectory import from_config
+from swarm.engines.inproc import run_inprocess
+from swarm.engines.multirun import _Union, batch_key, run_batch, unbatchable
+from swarm.experiment import load_experiment, plan_units, run_experiment, scenario_for
+from swarm.output.rundir import metrics_document
+
+RECORDED = ("t", "x", "y", "psi", "mode", "slot", "target", "a_m", "clearance", "cmd", "age", "safety")
+
+
+def scen(name, seed=1, duration=8.0, **params):
+    return scenario_for({"scenario": name, "params": params, "seed": seed, "fixed": {"duration_s": duration}})
+
+
+def assert_same_as_alone(scenarios):
+    """run_batch gives every run the recording and metrics.json of its own in-process run."""
+    batched = run_batch(scenarios)
+    assert len(batched) == len(scenarios)
+    for s, b in zip(scenarios, batched, strict=True):
+        a = run_inprocess(s)
+        for name in RECORDED:
+            np.testing.assert_array_equal(getattr(b.recorder, name), getattr(a.recorder, name), err_msg=name)
+        assert json.dumps(metrics_document(b), sort_keys=True) == json.dumps(metrics_document(a), sort_keys=True)
+    return batched
+
+
+def random_faults(rng):
+    """A [faults] table with a random mix of every vectorized link fault."""
+    t = {"faults.delay_ms": float(rng.choice([0.0, 20.0, 65.0, 300.0])),
+         "faults.loss": float(rng.choice([0.0, 0.1, 0.4])),
+         "faults.loss_model": str(rng.choice(["bernoulli", "gilbert-elliott"]))}
+    if rng.random() < 0.5:
+        t["faults.jitter_ms"] = float(rng.uniform(5.0, 60.0))
+        t["faults.jitter"] = str(rng.choice(["uniform", "normal", "pareto"]))
+    if rng.random() < 0.4:
+        t["faults.duplicate"] = 0.2
+    if rng.random() < 0.4:
+        t["faults.reorder"] = 0.3
+        t["faults.reorder_ms"] = float(rng.choice([20.0, 90.0]))
+    if rng.random() < 0.3:
+        t["faults.noise_pos_m"] = 0.3
+        t["faults.noise_psi_rad"] = 0.02
+    if rng.random() < 0.3:
+        t["faults.bias_pos_m"] = [0.2, -0.1]
+    if rng.random() < 0.3:
+        t["faults.partition"] = [{"t0_s": 2.0, "t1_s": 3.5, "from": [1]}]
+    if rng.random() < 0.3:
+        t["faults.link"] = [{"to_layers": [2], "delay_ms": 150.0, "loss": 0.2}]
+    return t
+
+
+@pytest.mark.parametrize("name", ["v-straight", "hex-circle"])
+@pytest.mark.parametrize("comp", [False, True])
+def test_a_mixed_batch_with_link_faults_is_each_run_alone(name, comp):
+    rng = np.random.default_rng(7 + comp)
+    runs = []
+    for seed in range(1, 7):
+        params = {**random_faults(rng), "faults.compensation": comp, "init.spread_m": float(rng.choice([2.0, 12.0]))}
+        runs.append(scen(name, seed, **params))
+    runs.append(scen(name, 9, **{"faults.delay_ms": 0.0, "faults.compensation": comp}))  # clean links
+    assert len({batch_key(s) for s in runs}) == 1
+    batched = assert_same_as_alone(runs)
+    assert {json.dumps(metrics_document(b)["faults"]["totals"]) for b in batched[:-1]}.__len__() > 1
+
+
+def test_a_batch_without_a_fault_layer_and_a_moving_obstacle():
+    runs = [scen("crossing", seed, duration=10.0, **{"init.spread_m": sp}) for seed, sp in
+            ((1, 0.0), (2, 8.0), (3, 15.0))]
+    assert runs[0].faults is None
+    assert_same_as_alone(runs)
+
+
+def test_a_batch_of_one_is_the_run():
+    assert_same_as_alone([scen("hex-straight", 4, **{"faults.delay_ms": 100.0, "faults.loss": 0.3})])
+
+
+def test_the_roots_of_a_batch_step_as_the_scalar_root_law():
+    s = scen("v-circle")
+    f = s.flight_formation
+    u = _Union(f, 5)
+    rng = np.random.default_rng(3)
+    b = AgentBatch(u.formation, np.arange(u.formation.n), AgentParams.for_scenario(s), from_config(s.leader),
+                   roots=u.roots)
+    b.on_pose(rng.normal(0.0, 30.0, (u.formation.n, 2)), rng.uniform(-7.0, 7.0, u.formation.n))
+    ref = b.trajectory.reference(3.7)
+    t1, u1 = np.zeros((u.formation.n, 2)), np.zeros((u.formation.n, 3))
+    t2, u2 = t1.copy(), u1.copy()
+    b._step_roots(u.roots, t1, u1, ref)
+    for i in u.roots.tolist():
+        b._step_root(i, t2, u2, ref)
+    np.testing.assert_array_equal(u1, u2)
+    np.testing.assert_array_equal(t1, t2)
+    assert np.count_nonzero(u1[u.roots])  # not a trivially zero command
+
+
+def test_what_cannot_share_a_batch():
+    base = scen("v-straight", **{"faults.loss": 0.1})
+    assert batch_key(base) == batch_key(scen("v-straight", 5, **{"faults.delay_ms": 300.0, "init.spread_m": 9.0}))
+    assert batch_key(base) != batch_key(scen("v-straight", **{"control.kp": 0.9, "faults.loss": 0.1}))
+    assert batch_key(base) != batch_key(scen("v-straight"))  # a fault layer or none
+    assert batch_key(base) != batch_key(scen("v-straight", **{"faults.compensation": True}))
+    assert batch_key(base) != batch_key(scen("v-circle", **{"faults.loss": 0.1}))
+    for params, why in (({"safety.enabled": True}, "safety filter"),
+                        ({"faults.corrupt": 0.1}, "corruption"),
+                        ({"faults.hol": 0.05}, "head-of-line"),
+                        ({"faults.process": [{"uav": 2, "kill_at_s": 3.0}]}, "process")):
+        s = scen("v-straight", **params)
+        assert batch_key(s) is None
+        assert why in unbatchable(s)
+    with pytest.raises(ValueError, match="cannot share a batch"):
+        run_batch([base, scen("v-straight", **{"control.kp": 0.9, "faults.loss": 0.1})])
+
+
+def test_plan_units_batches_compatible_runs_and_keeps_the_rest_alone(tmp_path):
+    exp_file = tmp_path / "e.toml"
+    exp_file.write_text('name = "mix"\nscenarios = ["v-straight", "hex-straight"]\nseeds = [1, 2, 3]\n'
+                        '[set]\nduration_s = 6.0\n[grid]\n"faults.corrupt" = [0.0, 0.2]\n'
+                        '"faults.delay_ms" = [0.0, 100.0]\n')
+    runs = load_experiment(str(exp_file)).runs()
+    units = plan_units(runs, 4, 2)
+    assert sorted(s["run_id"] for u in units for s in u) == sorted(r["run_id"] for r in runs)
+    corrupt = [u for u in units if u[0]["params"]["faults.corrupt"] > 0]
+    assert corrupt and all(len(u) == 1 for u in corrupt)
+    clean = [u for u in units if u[0]["params"]["faults.corrupt"] == 0]
+    assert [len(u) for u in clean] == [3, 3, 3, 3]  # 6 runs a scenario: two batches of 3, not 4 + 2
+    for u in clean:
+        assert len({(s["scenario"]) for s in u}) == 1
+    assert all(len(u) == 1 for u in plan_units(runs, 1, 2))
+
+
+def test_a_batched_sweep_writes_the_results_csv_of_one_run_at_a_time(tmp_path):
+    exp_file = tmp_path / "e.toml"
+    exp_file.write_text('name = "mix"\nscenarios = ["v-straight", "hex-circle"]\nseeds = [1, 2]\n'
+                        '[set]\nduration_s = 10.0\n[grid]\n"faults.delay_ms" = [0.0, 200.0]\n'
+                        '"faults.loss" = [0.0, 0.3]\n"faults.corrupt" = [0.0, 0.1]\n')
+    exp = load_experiment(str(exp_file))
+    one = run_experiment(exp, tmp_path / "one", jobs=2, progress=False, figures=False, batch=1)
+    many = run_experiment(exp, tmp_path / "many", jobs=2, progress=False, figures=False, batch=8)
+    assert one.read_bytes() == many.read_bytes()
+    with open(many) as fh:
+        assert len(list(csv.DictReader(fh))) == 32
+    stored = [json.loads(p.read_text()) for p in (tmp_path / "many" / "runs").glob("*.json")]
+    assert max(r.get("batch", 1) for r in stored) > 1  # some were batched
+
+
+def test_bad_batch_option_is_one_line_and_exit_2(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "swarm", "experiment", "delay-loss", "--batch", "0",
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "--batch" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
