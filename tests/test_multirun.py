@@ -12,6 +12,7 @@ import pytest
 
 from swarm.core.agent import AgentBatch
 from swarm.core.agent.batch import AgentParams
+from swarm.core.enums import Mode
 from swarm.core.trajectory import from_config
 from swarm.engines.inproc import run_inprocess
 from swarm.engines.multirun import _Union, batch_key, run_batch, unbatchable
@@ -76,6 +77,20 @@ def test_a_mixed_batch_with_link_faults_is_each_run_alone(name, comp):
     assert {json.dumps(metrics_document(b)["faults"]["totals"]) for b in batched[:-1]}.__len__() > 1
 
 
+def test_runs_with_their_own_obstacles_and_leader_paths_share_a_batch():
+    """v-straight (a straight leader, one rect) beside v-circle (a circling leader, a circle
+    and a rect) and a v-straight without obstacles: each senses its own obstacles only."""
+    rng = np.random.default_rng(11)
+    runs = [scen("v-straight", 1, 25.0, **random_faults(rng)), scen("v-circle", 2, 25.0, **random_faults(rng)),
+            scen("v-straight", 3, 25.0, obstacle=[], **random_faults(rng)),
+            scen("v-circle", 4, 25.0, **{**random_faults(rng), "init.spread_m": 10.0})]
+    assert len({batch_key(s) for s in runs}) == 1
+    assert runs[2].obstacle == [] and runs[0].obstacle != runs[1].obstacle
+    batched = assert_same_as_alone(runs)
+    modes = [set(np.unique(b.recorder.mode).tolist()) for b in batched]
+    assert Mode.AVOIDANCE in modes[0] and Mode.AVOIDANCE not in modes[2]  # only where there is an obstacle
+
+
 def test_a_batch_without_a_fault_layer_and_a_moving_obstacle():
     runs = [scen("crossing", seed, duration=10.0, **{"init.spread_m": sp}) for seed, sp in
             ((1, 0.0), (2, 8.0), (3, 15.0))]
@@ -112,7 +127,10 @@ def test_what_cannot_share_a_batch():
     assert batch_key(base) != batch_key(scen("v-straight", **{"control.kp": 0.9, "faults.loss": 0.1}))
     assert batch_key(base) != batch_key(scen("v-straight"))  # a fault layer or none
     assert batch_key(base) != batch_key(scen("v-straight", **{"faults.compensation": True}))
-    assert batch_key(base) != batch_key(scen("v-circle", **{"faults.loss": 0.1}))
+    assert batch_key(base) == batch_key(scen("v-circle", **{"faults.loss": 0.1}))  # own path and obstacles
+    assert batch_key(base) != batch_key(scen("hex-straight", **{"faults.loss": 0.1}))  # another formation
+    assert batch_key(base) != batch_key(scen("v-straight", **{"leader.speed_mps": 3.0, "faults.loss": 0.1}))
+    assert batch_key(base) != batch_key(scen("v-straight", duration=9.0, **{"faults.loss": 0.1}))
     for params, why in (({"safety.enabled": True}, "safety filter"),
                         ({"faults.corrupt": 0.1}, "corruption"),
                         ({"faults.hol": 0.05}, "head-of-line"),

@@ -19,6 +19,7 @@ head-of-line stalls: :func:`unbatchable`) is flown alone by the in-process engin
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable, Sequence
 
@@ -33,7 +34,8 @@ from swarm.core.config import Scenario
 from swarm.core.errors import check_interrupted
 from swarm.core.formation import Formation
 from swarm.core.geometry import Array
-from swarm.core.trajectory import from_config
+from swarm.core.obstacles import ObstacleMotion
+from swarm.core.trajectory import Trajectory, from_config
 from swarm.engines.bus import DirectBus
 from swarm.engines.inproc import PROGRESS_EVERY, finish_run
 from world.ledger import RunLedger
@@ -61,9 +63,11 @@ def batch_key(s: Scenario) -> str | None:
         return None
     f = s.flight_formation
     fc = s.faults
-    agent = AgentParams.for_scenario(s)
-    return repr((f.to_toml_dict(), f.root, s.duration_s, s.dt_s, s.leader, s.obstacle, agent,
-                 s.resilience, fc is None))
+    agent = AgentParams.for_scenario(s)  # with the leader's cruise speed (the look-ahead window)
+    # polygons are padded to the batch's most vertices: runs share a batch only with the
+    # same most (padding is not known to change nothing)
+    vmax = max((len(o.vertices) for o in s.obstacle if o.shape == "polygon"), default=0)
+    return repr((f.to_toml_dict(), f.root, s.duration_s, s.dt_s, agent, s.resilience, fc is None, vmax))
 
 
 class _Union:
@@ -208,8 +212,32 @@ def run_batch(scenarios: Sequence[Scenario], *, record: bool = True,
         p, psi = initial_state(s, f, np.random.default_rng(s.seed))
         sim.p[r * n:(r + 1) * n] = p
         sim.psi[r * n:(r + 1) * n] = psi
+    # the obstacles: every run's, equal ones once; a UAV senses only its own run's
+    motions = [ObstacleMotion.from_dicts([vars(o) for o in s.obstacle]) for s in scenarios]
+    col: dict[str, int] = {}
+    items: list[dict] = []
+    own_cols: list[list[int]] = []
+    for mo in motions:
+        cols = []
+        for o in mo.items:
+            key = json.dumps(o, sort_keys=True)
+            if key not in col:
+                col[key] = len(items)
+                items.append(o)
+            cols.append(col[key])
+        own_cols.append(cols)
+    sim.motion = ObstacleMotion.from_dicts(items)
+    sim.obstacles = sim.motion.at(0.0)
+    own = None  # (R N, M): run r's UAVs and its obstacles (None: every run has them all)
+    if any(len(c) != len(items) for c in own_cols):
+        own = np.zeros((R * n, len(items)), dtype=bool)
+        for r, cols in enumerate(own_cols):
+            own[r * n:(r + 1) * n, cols] = True
     params = AgentParams.for_scenario(s0)
-    batch = AgentBatch(u.formation, np.arange(R * n), params, from_config(s0.leader), roots=u.roots)
+    paths: dict[object, Trajectory] = {}  # one trajectory per distinct leader path
+    root_paths = [paths.setdefault(repr(s.leader), from_config(s.leader)) for s in scenarios]
+    batch = AgentBatch(u.formation, np.arange(R * n), params, root_paths[0], roots=u.roots,
+                       root_paths=root_paths)
     faulted = s0.faults is not None
     direct = None if faulted else DirectBus(u.formation)
     links = _FaultLinks(u, scenarios) if faulted else None
@@ -226,6 +254,9 @@ def run_batch(scenarios: Sequence[Scenario], *, record: bool = True,
     for k in range(K):
         t = sim.t
         clearance, sensed = sim.sense()
+        if own is not None and clearance is not None:  # WorldSim.sense of each run alone
+            sensed = sensed & own
+            clearance = np.where(own, clearance, np.inf)
         trig = sim.heading_trig()
         batch.on_pose(sim.p, sim.psi, trig)
         batch.on_obstacles(sim.obstacles, sensed)
@@ -267,12 +298,11 @@ def run_batch(scenarios: Sequence[Scenario], *, record: bool = True,
             if progress is not None:
                 progress(k, K)
     results = []
-    motion = sim.motion
     for r, s in enumerate(scenarios):
         led = ledgers[r]
         led.stale_ticks = stale_ticks[r * n:(r + 1) * n].copy()
         if links is not None:
             led.add_link_counters(links.counters(r))
         rr = rec.columns(r * n, (r + 1) * n) if rec is not None else None
-        results.append(finish_run(s, f, rr, led, K, motion, None))
+        results.append(finish_run(s, f, rr, led, K, motions[r], None))
     return results

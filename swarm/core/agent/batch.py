@@ -149,7 +149,8 @@ class AgentBatch:
     """
 
     def __init__(self, formation: Formation, members: Sequence[int], params: AgentParams,
-                 trajectory: Trajectory | None, *, roots: Sequence[int] | None = None) -> None:
+                 trajectory: Trajectory | None, *, roots: Sequence[int] | None = None,
+                 root_paths: Sequence[Trajectory] | None = None) -> None:
         f = formation
         self.formation = f
         self.members = np.asarray(members, dtype=int)
@@ -165,6 +166,13 @@ class AgentBatch:
         self.is_follower = ~self.is_root
         if self.is_root.any() and trajectory is None:
             raise ValueError("the root leader needs a trajectory")
+        # a batch of runs: the trajectory each root row flies (default ``trajectory``)
+        self._paths: dict[int, Trajectory] = {}
+        if root_paths is not None:
+            if roots is None or len(root_paths) != len(roots):
+                raise ValueError("root_paths needs one trajectory per root")
+            pos = {int(g): i for i, g in enumerate(m.tolist())}
+            self._paths = {pos[int(g)]: tr for g, tr in zip(roots, root_paths, strict=True)}
         self.leader_idx = f.leader_idx[m]  # (n, 2) formation indices
         self.lam = f.lam[m]
         self.dx_a, self.dx_b, self.dy_nom = f.dx_a[m], f.dx_b[m], f.dy[m]
@@ -197,7 +205,14 @@ class AgentBatch:
         n = self.n
         self._k = _Consts.of(self)
         self._roots = [int(i) for i in np.flatnonzero(self.is_root)]
-        self._root_rows = np.array(self._roots, dtype=np.int64)
+        # the root rows by the trajectory they fly (one group unless a batch of runs
+        # flies several leader paths)
+        groups: dict[int, tuple[Trajectory, list[int]]] = {}
+        for i in self._roots:
+            tr = self._paths.get(i, self.trajectory)
+            if tr is not None:
+                groups.setdefault(id(tr), (tr, []))[1].append(i)
+        self._root_groups = [(tr, np.array(rows, dtype=np.int64)) for tr, rows in groups.values()]
         self._fol = as_selector(np.flatnonzero(self.is_follower), n)
         self._n_fol = int(np.count_nonzero(self.is_follower))
         # every row follows one leader (the root's rows: itself): see _reference
@@ -321,18 +336,17 @@ class AgentBatch:
             u[waiting] = 0.0
             mode[waiting] = int(Mode.WAITING)
             a_m[waiting] = 0.0
-        if self._roots:  # the reference of this tick, the same for every root row
+        if len(self._roots) > 1 and not self._root_shift:  # a batch of runs: R roots at once
+            for tr, rr in self._root_groups:
+                self.xi[rr] = 0.0
+                self.dy_cmd[rr] = self.dy_nom[rr]
+                self.avoiding[rr] = False
+                mode[rr] = int(Mode.LEADER)
+                a_m[rr] = 0.0
+                self._step_roots(rr, target, u, tr.reference(now))
+        elif self._roots:
             assert self.trajectory is not None
             ref = self.trajectory.reference(now)
-        if len(self._roots) > 1 and not self._root_shift:  # a batch of runs: R roots at once
-            rr = self._root_rows
-            self.xi[rr] = 0.0
-            self.dy_cmd[rr] = self.dy_nom[rr]
-            self.avoiding[rr] = False
-            mode[rr] = int(Mode.LEADER)
-            a_m[rr] = 0.0
-            self._step_roots(rr, target, u, ref)
-        else:
             for i in self._roots:  # the follower law ran on the root's rows too: undo it
                 self.xi[i] = 0.0
                 self.dy_cmd[i] = self.dy_nom[i]
