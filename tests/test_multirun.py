@@ -91,6 +91,29 @@ def test_runs_with_their_own_obstacles_and_leader_paths_share_a_batch():
     assert Mode.AVOIDANCE in modes[0] and Mode.AVOIDANCE not in modes[2]  # only where there is an obstacle
 
 
+@pytest.mark.parametrize("comp", [False, True])
+def test_runs_with_their_own_gains_limits_and_windows_share_a_batch(comp):
+    """Every numeric agent and world parameter of its own per run: gains, limits, the
+    avoidance distances and window, the sensing range, the leader's speed, the stale and
+    extrapolation limits."""
+    rng = np.random.default_rng(5 + comp)
+    runs = [scen("hex-straight", 1, 20.0, **{"faults.delay_ms": 100.0, "faults.compensation": comp})]
+    for seed in range(2, 6):
+        params = {**random_faults(rng), "faults.compensation": comp,
+                  "control.kp": float(rng.uniform(1.5, 4.0)), "control.ki": float(rng.uniform(1.0, 3.0)),
+                  "control.kpsi": float(rng.uniform(1.0, 3.0)), "control.vx_max_mps": float(rng.uniform(5.0, 9.0)),
+                  "control.vy_max_mps": float(rng.uniform(2.0, 5.0)), "control.w_max_radps": float(rng.uniform(0.8, 2.0)),
+                  "avoidance.d_safe_m": float(rng.uniform(2.0, 5.0)), "avoidance.hysteresis_m": float(rng.uniform(0.2, 2.0)),
+                  "avoidance.v_shift_mps": float(rng.uniform(1.5, 3.5)), "avoidance.look_ahead_s": float(rng.uniform(3.0, 8.0)),
+                  "avoidance.sensor_range_m": float(rng.uniform(8.0, 40.0)),
+                  "avoidance.maintenance_eps_m": float(rng.uniform(0.005, 0.05)),
+                  "leader.speed_mps": float(rng.uniform(1.5, 3.0)), "faults.stale_after_s": float(rng.uniform(0.1, 0.6)),
+                  "faults.compensation_max_s": float(rng.uniform(0.2, 1.0)), "init.spread_m": 6.0}
+        runs.append(scen("hex-straight", seed, 20.0, **params))
+    assert len({batch_key(s) for s in runs}) == 1
+    assert_same_as_alone(runs)
+
+
 def test_a_batch_without_a_fault_layer_and_a_moving_obstacle():
     runs = [scen("crossing", seed, duration=10.0, **{"init.spread_m": sp}) for seed, sp in
             ((1, 0.0), (2, 8.0), (3, 15.0))]
@@ -124,12 +147,16 @@ def test_the_roots_of_a_batch_step_as_the_scalar_root_law():
 def test_what_cannot_share_a_batch():
     base = scen("v-straight", **{"faults.loss": 0.1})
     assert batch_key(base) == batch_key(scen("v-straight", 5, **{"faults.delay_ms": 300.0, "init.spread_m": 9.0}))
-    assert batch_key(base) != batch_key(scen("v-straight", **{"control.kp": 0.9, "faults.loss": 0.1}))
+    assert batch_key(base) == batch_key(scen("v-straight", **{"control.kp": 0.9, "faults.loss": 0.1}))
+    for switch in ("control.anti_windup", "avoidance.maintenance"):
+        assert batch_key(base) != batch_key(scen("v-straight", **{switch: False, "faults.loss": 0.1}))
+    assert batch_key(base) != batch_key(scen("v-straight", **{"avoidance.heading_in_avoidance": True,
+                                                               "faults.loss": 0.1}))
     assert batch_key(base) != batch_key(scen("v-straight"))  # a fault layer or none
     assert batch_key(base) != batch_key(scen("v-straight", **{"faults.compensation": True}))
     assert batch_key(base) == batch_key(scen("v-circle", **{"faults.loss": 0.1}))  # own path and obstacles
     assert batch_key(base) != batch_key(scen("hex-straight", **{"faults.loss": 0.1}))  # another formation
-    assert batch_key(base) != batch_key(scen("v-straight", **{"leader.speed_mps": 3.0, "faults.loss": 0.1}))
+    assert batch_key(base) == batch_key(scen("v-straight", **{"leader.speed_mps": 3.0, "faults.loss": 0.1}))
     assert batch_key(base) != batch_key(scen("v-straight", duration=9.0, **{"faults.loss": 0.1}))
     for params, why in (({"safety.enabled": True}, "safety filter"),
                         ({"faults.corrupt": 0.1}, "corruption"),
@@ -139,7 +166,7 @@ def test_what_cannot_share_a_batch():
         assert batch_key(s) is None
         assert why in unbatchable(s)
     with pytest.raises(ValueError, match="cannot share a batch"):
-        run_batch([base, scen("v-straight", **{"control.kp": 0.9, "faults.loss": 0.1})])
+        run_batch([base, scen("v-straight", **{"avoidance.maintenance": False, "faults.loss": 0.1})])
 
 
 def test_plan_units_batches_compatible_runs_and_keeps_the_rest_alone(tmp_path):

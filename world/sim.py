@@ -75,6 +75,12 @@ class WorldSim:
                                 if s.safety.enabled else None)
         self.v = np.zeros((f.n, 2))  # world velocity over the last step, m/s (0 at t = 0)
 
+    def per_uav(self, bounds: tuple[Array, Array], sensor_range_m: Array) -> None:
+        """Each UAV's own input limits (:func:`world.dynamics.saturation_bounds` rows, Eq 12)
+        and obstacle sensing range (m, (N, 1)): a batch of runs (:mod:`swarm.engines.multirun`)."""
+        self._bounds = bounds
+        self._range = sensor_range_m
+
     @property
     def t(self) -> float:
         return self.k * self.dt

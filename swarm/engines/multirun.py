@@ -38,6 +38,7 @@ from swarm.core.obstacles import ObstacleMotion
 from swarm.core.trajectory import Trajectory, from_config
 from swarm.engines.bus import DirectBus
 from swarm.engines.inproc import PROGRESS_EVERY, finish_run
+from world.dynamics import saturation_bounds
 from world.ledger import RunLedger
 from world.recorder import Recorder
 from world.result import RunResult
@@ -63,11 +64,13 @@ def batch_key(s: Scenario) -> str | None:
         return None
     f = s.flight_formation
     fc = s.faults
-    agent = AgentParams.for_scenario(s)  # with the leader's cruise speed (the look-ahead window)
+    # the agent's switches (its numbers may differ: AgentBatch's row_params)
+    switches = (s.control.anti_windup, s.avoidance.maintenance, s.avoidance.heading_in_avoidance,
+                fc is None, fc is not None and fc.compensation)
     # polygons are padded to the batch's most vertices: runs share a batch only with the
     # same most (padding is not known to change nothing)
     vmax = max((len(o.vertices) for o in s.obstacle if o.shape == "polygon"), default=0)
-    return repr((f.to_toml_dict(), f.root, s.duration_s, s.dt_s, agent, s.resilience, fc is None, vmax))
+    return repr((f.to_toml_dict(), f.root, s.duration_s, s.dt_s, switches, vmax))
 
 
 class _Union:
@@ -233,11 +236,17 @@ def run_batch(scenarios: Sequence[Scenario], *, record: bool = True,
         own = np.zeros((R * n, len(items)), dtype=bool)
         for r, cols in enumerate(own_cols):
             own[r * n:(r + 1) * n, cols] = True
-    params = AgentParams.for_scenario(s0)
+    # each run's own limits (Eq 12) and sensing range in the world
+    lo, hi = zip(*(saturation_bounds(n, s.control.vx_min_mps, s.control.vx_max_mps, s.control.vy_max_mps,
+                                     s.control.w_max_radps) for s in scenarios), strict=True)
+    sim.per_uav((np.concatenate(lo), np.concatenate(hi)),
+                np.repeat([s.avoidance.sensor_range_m for s in scenarios], n)[:, None])
+    run_params = [AgentParams.for_scenario(s) for s in scenarios]
+    params = run_params[0]
     paths: dict[object, Trajectory] = {}  # one trajectory per distinct leader path
     root_paths = [paths.setdefault(repr(s.leader), from_config(s.leader)) for s in scenarios]
     batch = AgentBatch(u.formation, np.arange(R * n), params, root_paths[0], roots=u.roots,
-                       root_paths=root_paths)
+                       root_paths=root_paths, row_params=[q for q in run_params for _ in range(n)])
     faulted = s0.faults is not None
     direct = None if faulted else DirectBus(u.formation)
     links = _FaultLinks(u, scenarios) if faulted else None

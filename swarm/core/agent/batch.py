@@ -26,7 +26,7 @@ and the obstacle code runs only on ticks where a member senses an obstacle.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -126,18 +126,27 @@ class _Consts:
     @staticmethod
     def of(b: AgentBatch) -> _Consts:
         p = b.params
-        cc, ac = p.control, p.avoidance
-        step = ac.v_shift_mps * p.dt_s
-        scalars = (np.array(float(v)) for v in (
-            -cc.kp, cc.ki, cc.kpsi, p.dt_s, step, -step, cc.w_max_radps, -cc.w_max_radps,
-            ac.d_safe_m, ac.hysteresis_m, ac.maintenance_eps_m))
         n = b.n
         dx = np.stack([b.dx_a, b.dx_b])
+        rows = b.row_params
+        col = b.per_row  # a 0-d array, or one value per member (of a batch of runs)
+        if rows is None:
+            cc = p.control
+            u_lo = np.tile([cc.vx_min_mps, -cc.vy_max_mps], (n, 1))
+            u_hi = np.tile([cc.vx_max_mps, cc.vy_max_mps], (n, 1))
+        else:
+            u_lo = np.array([[q.control.vx_min_mps, -q.control.vy_max_mps] for q in rows])
+            u_hi = np.array([[q.control.vx_max_mps, q.control.vy_max_mps] for q in rows])
         return _Consts(
-            *scalars, lam2=np.repeat(b.lam[:, None], 2, 1), dx2=np.repeat(dx[:, :, None], 2, 2),
-            side_nz=b.side != 0,
-            u_lo=np.tile([cc.vx_min_mps, -cc.vy_max_mps], (n, 1)),
-            u_hi=np.tile([cc.vx_max_mps, cc.vy_max_mps], (n, 1)))
+            neg_kp=col(lambda q: -q.control.kp, True), ki=col(lambda q: q.control.ki, True),
+            kpsi=col(lambda q: q.control.kpsi), dt=np.array(float(p.dt_s)),
+            step=col(lambda q: q.avoidance.v_shift_mps * q.dt_s),
+            neg_step=col(lambda q: -(q.avoidance.v_shift_mps * q.dt_s)),
+            w_max=col(lambda q: q.control.w_max_radps), neg_w_max=col(lambda q: -q.control.w_max_radps),
+            d_safe=col(lambda q: q.avoidance.d_safe_m), hysteresis=col(lambda q: q.avoidance.hysteresis_m),
+            eps_maint=col(lambda q: q.avoidance.maintenance_eps_m),
+            lam2=np.repeat(b.lam[:, None], 2, 1), dx2=np.repeat(dx[:, :, None], 2, 2),
+            side_nz=b.side != 0, u_lo=u_lo, u_hi=u_hi)
 
 
 class AgentBatch:
@@ -150,8 +159,14 @@ class AgentBatch:
 
     def __init__(self, formation: Formation, members: Sequence[int], params: AgentParams,
                  trajectory: Trajectory | None, *, roots: Sequence[int] | None = None,
-                 root_paths: Sequence[Trajectory] | None = None) -> None:
+                 root_paths: Sequence[Trajectory] | None = None,
+                 row_params: Sequence[AgentParams] | None = None) -> None:
         f = formation
+        # a batch of runs (swarm.engines.multirun): each member's own parameters, whose
+        # numbers may differ (the switches, the step and the safety filter may not)
+        self.row_params = list(row_params) if row_params is not None else None
+        if self.row_params is not None and len(self.row_params) != len(members):
+            raise ValueError("row_params needs one AgentParams per member")
         self.formation = f
         self.members = np.asarray(members, dtype=int)
         self.params = params
@@ -183,10 +198,12 @@ class AgentBatch:
         self.psi = np.zeros(n)
         self._own_trig: Array | None = None  # (cos, sin) of psi, when the caller has them
         self.leaders = LeaderCache(self.leader_idx, m, self.is_follower, f.ids)
-        ac = params.avoidance
-        self.avoidance = Avoidance(self.side, self.ref_dx - ac.look_behind_m,
-                                   self.ref_dx + ac.look_ahead_s * params.cruise_speed_mps,
-                                   ac.d_safe_m, ac.hysteresis_m)  # Section 4.2's window
+        # Section 4.2's window; the largest d_safe and hysteresis bound the scalar path's pruning
+        self.avoidance = Avoidance(self.side, *self._window(),
+                                   float(np.max(self.per_row(lambda q: q.avoidance.d_safe_m))),
+                                   float(np.max(self.per_row(lambda q: q.avoidance.hysteresis_m))))
+        self._stale_after = self.per_row(lambda q: q.stale_after_s, True)
+        self._comp_max = self.per_row(lambda q: q.compensation_max_s, True)
         # controller and mode state
         self.xi = np.zeros((n, 2))
         self.dy_cmd = self.dy_nom.copy()
@@ -258,11 +275,27 @@ class AgentBatch:
         self._root_shift = {int(r): (float(rel[m[r], 0]), float(rel[m[r], 1]))
                             for r in np.flatnonzero(self.is_root) if m[r] != self.formation.root}
         self.leaders.relink(self.leader_idx, self.is_follower)
-        ac, P = self.params.avoidance, self.params
-        self.avoidance.set_window(self.side, self.ref_dx - ac.look_behind_m,
-                                  self.ref_dx + ac.look_ahead_s * P.cruise_speed_mps)
+        self.avoidance.set_window(self.side, *self._window())
         self._derive()
         return rows
+
+    def per_row(self, get: Callable[[AgentParams], float], column: bool = False) -> Array:
+        """A parameter as a 0-d array, or, in a batch of runs whose members' values differ,
+        one per member ((n,), or (n, 1) with ``column``: to multiply (n, 2) arrays)."""
+        rows = self.row_params
+        if rows is None:
+            return np.array(float(get(self.params)))
+        v = [float(get(q)) for q in rows]
+        if all(x == v[0] for x in v):
+            return np.array(v[0])
+        a = np.array(v)
+        return a[:, None] if column else a
+
+    def _window(self) -> tuple[Array, Array]:
+        """Each member's longitudinal window [xl, xh] in its reference frame (Section 4.2)."""
+        behind = self.per_row(lambda q: q.avoidance.look_behind_m)
+        ahead = self.per_row(lambda q: q.avoidance.look_ahead_s * q.cruise_speed_mps)
+        return self.ref_dx - behind, self.ref_dx + ahead
 
     def reset(self, rows: Sequence[int]) -> None:
         """Forget everything of these members (a restarted agent process)."""
@@ -317,11 +350,11 @@ class AgentBatch:
         if P.stale_after_s != math.inf or P.compensation:
             age2 = ld.age(now)
             age_s = age2.max(axis=1)
-            stale = age2 > P.stale_after_s
+            stale = age2 > self._stale_after
         pred = None
         if P.compensation and self._n_fol:
             # extrapolate each held leader state by its age (beyond the paper)
-            pred = ld.predicted(now, P.compensation_max_s)
+            pred = ld.predicted(now, self._comp_max)
         if self._n_fol and np.count_nonzero(ld.have) == 2 * n:  # all have their leaders
             target, u, mode, a_m = self._step_followers(pred)
         elif not np.count_nonzero(ld.have[self._fol].all(axis=1)):  # none has: all wait
@@ -390,7 +423,17 @@ class AgentBatch:
     def _step_roots(self, rows: np.ndarray, target: Array, u: Array, r: Reference) -> None:
         """:meth:`_step_root` on several root rows at once (none shifted), with its very
         operations, in its order, elementwise: the same bits (tests/test_multirun.py)."""
-        cc = self.params.control
+        rp = self.row_params
+        if rp is None:
+            cc = self.params.control
+            kp, kpsi, w_max = cc.kp, cc.kpsi, cc.w_max_radps
+            vx_lo, vx_hi, vy_max = cc.vx_min_mps, cc.vx_max_mps, cc.vy_max_mps
+        else:  # each root's own gains and limits
+            c_ = [rp[i].control for i in rows.tolist()]
+            kp, kpsi, w_max = (np.array([c.kp for c in c_]), np.array([c.kpsi for c in c_]),
+                               np.array([c.w_max_radps for c in c_]))
+            vx_lo, vx_hi, vy_max = (np.array([c.vx_min_mps for c in c_]), np.array([c.vx_max_mps for c in c_]),
+                                    np.array([c.vy_max_mps for c in c_]))
         rpx, rpy = r.p.tolist()
         rvx, rvy = r.v.tolist()
         psi = self.psi[rows]
@@ -400,10 +443,10 @@ class AgentBatch:
         ex, ey = self.p[rows, 0] - rpx, self.p[rows, 1] - rpy
         ebx, eby = c * ex + s * ey, -s * ex + c * ey
         vfx, vfy = c * rvx + s * rvy, -s * rvx + c * rvy
-        w = r.w + cc.kpsi * ((r.psi - psi + math.pi) % (2.0 * math.pi) - math.pi)
-        u[rows, 0] = _clip_v(vfx - cc.kp * ebx, cc.vx_min_mps, cc.vx_max_mps)
-        u[rows, 1] = _clip_v(vfy - cc.kp * eby, -cc.vy_max_mps, cc.vy_max_mps)
-        u[rows, 2] = _clip_v(w, -cc.w_max_radps, cc.w_max_radps)
+        w = r.w + kpsi * ((r.psi - psi + math.pi) % (2.0 * math.pi) - math.pi)
+        u[rows, 0] = _clip_v(vfx - kp * ebx, vx_lo, vx_hi)
+        u[rows, 1] = _clip_v(vfy - kp * eby, -vy_max, vy_max)
+        u[rows, 2] = _clip_v(w, -w_max, w_max)
         target[rows] = (rpx, rpy)
 
     def _reference(self, pred: tuple[Array, Array] | None = None
@@ -546,6 +589,6 @@ def _clip(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
 
 
-def _clip_v(v: Array, lo: float, hi: float) -> Array:
+def _clip_v(v: Array, lo: float | Array, hi: float | Array) -> Array:
     """:func:`_clip` elementwise (NaN and signed zeros as it treats them)."""
     return np.where(v < lo, lo, np.where(v > hi, hi, v))
