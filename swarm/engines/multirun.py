@@ -1,15 +1,19 @@
 """Many runs in one batch: R runs of one formation stepped as one vectorized world.
 
-A sweep's runs that fly the same formation, for the same time, on the same step, past
-the same obstacles, with the same leader path and agent parameters (:func:`batch_key`)
-differ only in their seed (the initial state), ``[init]``, ``[metrics]``, ``[verdict]``
-and their link faults. :func:`run_batch` flies R of them as one formation of R x N UAVs
-(the R copies are disjoint: no UAV follows, senses or is sensed by one of another run),
-with one :class:`~swarm.core.agent.AgentBatch` whose R root rows fly the trajectory, one
-world step, and the fault layer vectorized over the R runs' links
-(:class:`faults.vector.LinkArrays`). Every per-UAV operation is elementwise, so each
-run's recording, metrics and ``metrics.json`` are bit for bit those of its own
-in-process run (:func:`swarm.engines.inproc.run_inprocess`; tests/test_multirun.py).
+Runs of a sweep that fly the same formation for the same time on the same step, with
+the same agent switches (:func:`batch_key`), may differ in everything else: seed and
+``[init]``, obstacles, leader path and speed, the numbers of ``[control]`` and
+``[avoidance]``, the stale and extrapolation limits, ``[metrics]``, ``[verdict]`` and
+their link faults. :func:`run_batch` flies R of them as one formation of R x N UAVs
+(the R copies are disjoint: no UAV follows, senses or is sensed by one of another run)
+with one :class:`~swarm.core.agent.AgentBatch` whose R root rows fly their runs' paths
+and whose rows carry their runs' parameters (``row_params``), one world step with each
+run's limits and sensing range (:meth:`world.sim.WorldSim.per_uav`), every run's
+obstacles (equal ones once; a UAV senses only its own run's), and the fault layer
+vectorized over the R runs' links (:class:`faults.vector.LinkArrays`). Every per-UAV
+operation is elementwise, so each run's recording, metrics and ``metrics.json`` are bit
+for bit those of its own in-process run (:func:`swarm.engines.inproc.run_inprocess`;
+tests/test_multirun.py).
 
 The tick is the in-process engine's (docs/ALGORITHM.md §9): own state, sensing, the
 leader states due, the step, the states sent, the record, the world's step. A run the
@@ -57,9 +61,9 @@ def unbatchable(s: Scenario) -> str | None:
 def batch_key(s: Scenario) -> str | None:
     """Runs with equal keys can share a batch; None for a run that cannot be batched.
 
-    The key holds what the batch shares: the formation, time and step, the leader path,
-    the obstacles, the agent's parameters (control, avoidance, delay compensation and the
-    stale limit) and whether there is a fault layer at all."""
+    The key holds what the batch shares: the formation, time and step, and the agent's
+    switches (anti-windup, maintenance, heading in avoidance, a fault layer or none, delay
+    compensation)."""
     if unbatchable(s) is not None:
         return None
     f = s.flight_formation
