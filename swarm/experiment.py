@@ -208,26 +208,31 @@ def plan_units(todo: list[dict[str, Any]], batch: int, slots: int) -> list[list[
     """The units of work of a sweep: runs that can share a batch
     (:func:`swarm.engines.multirun.batch_key`, in-process engine only) in batches of at
     most ``batch`` (fewer, of equal size, so that ``slots`` units can be in flight: every
-    worker has work), every other run alone; in the order of ``todo`` (by first run)."""
+    worker has work; and fewer for big runs, whose batch's recording would pass
+    :data:`swarm.engines.multirun.MAX_RECORDING_BYTES`), every other run alone; in the
+    order of ``todo`` (by first run)."""
     if batch <= 1:
         return [[spec] for spec in todo]
-    from swarm.engines.multirun import batch_key
+    from swarm.engines.multirun import batch_key, max_runs
 
     groups: dict[str, list[dict[str, Any]]] = {}
+    bound: dict[int, int] = {}  # a group's most runs a batch (by id of its list): its recording's size
     units: list[list[dict[str, Any]]] = []
     for spec in todo:
-        key = batch_key(scenario_for(spec)) if spec["engine"] == str(Engine.INPROC) else None
-        if key is None:
+        s = scenario_for(spec) if spec["engine"] == str(Engine.INPROC) else None
+        key = batch_key(s) if s is not None else None
+        if key is None or s is None:
             units.append([spec])
         else:
             if key not in groups:
                 groups[key] = []
                 units.append(groups[key])  # placed where its first run is
+                bound[id(groups[key])] = max_runs(s)
             groups[key].append(spec)
     size = max(1, min(batch, math.ceil(len(todo) / max(1, slots))))
     out: list[list[dict[str, Any]]] = []
     for u in units:
-        n = math.ceil(len(u) / size)
+        n = math.ceil(len(u) / min(size, bound.get(id(u), size)))
         step = math.ceil(len(u) / n)
         out.extend(u[i:i + step] for i in range(0, len(u), step))
     return out

@@ -15,7 +15,7 @@ from swarm.core.agent.batch import AgentParams
 from swarm.core.enums import Mode
 from swarm.core.trajectory import from_config
 from swarm.engines.inproc import run_inprocess
-from swarm.engines.multirun import _Union, batch_key, run_batch, unbatchable
+from swarm.engines.multirun import _Union, batch_key, max_runs, run_batch, unbatchable
 from swarm.experiment import load_experiment, plan_units, run_experiment, scenario_for
 from swarm.output.rundir import metrics_document
 
@@ -184,6 +184,18 @@ def test_plan_units_batches_compatible_runs_and_keeps_the_rest_alone(tmp_path):
     for u in clean:
         assert len({(s["scenario"]) for s in u}) == 1
     assert all(len(u) == 1 for u in plan_units(runs, 1, 2))
+
+
+def test_plan_units_keeps_a_batch_of_big_runs_within_the_recording_bound(tmp_path):
+    exp_file = tmp_path / "big.toml"
+    exp_file.write_text('name = "big"\nscenarios = ["v-straight"]\nseeds = ' + str(list(range(30))) +
+                        '\n[set]\nformation = "v:50"\nduration_s = 50.0\n')
+    runs = load_experiment(str(exp_file)).runs()
+    bound = max_runs(scenario_for(runs[0]))
+    assert 1 < bound < 30  # 101 UAVs x 2500 ticks: a batch of 48 would record over the bound
+    units = plan_units(runs, 48, 1)
+    assert all(len(u) <= bound for u in units) and sum(len(u) for u in units) == 30
+    assert len(units) == -(-30 // bound)
 
 
 def test_a_batched_sweep_writes_the_results_csv_of_one_run_at_a_time(tmp_path):

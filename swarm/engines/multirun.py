@@ -46,9 +46,18 @@ from world.dynamics import saturation_bounds
 from world.ledger import RunLedger
 from world.recorder import Recorder
 from world.result import RunResult
-from world.sim import WorldSim, initial_state
+from world.sim import WorldSim, initial_state, n_ticks
 
 DEFAULT_BATCH = 48  # runs a batch holds at most (swarm experiment --batch)
+MAX_RECORDING_BYTES = 512 * 2**20  # a batch's recording is kept under this (bigger runs: fewer a batch)
+_BYTES_PER_UAV_TICK = 13 * 8 + 2  # Recorder: 13 float64 and 2 int8 per UAV and tick
+
+
+def max_runs(s: Scenario) -> int:
+    """How many runs like ``s`` one batch may hold so its recording stays under
+    :data:`MAX_RECORDING_BYTES` (at least 1: a run alone records as much anyway)."""
+    per_run = s.flight_formation.n * n_ticks(s) * _BYTES_PER_UAV_TICK
+    return max(1, MAX_RECORDING_BYTES // per_run)
 
 
 def unbatchable(s: Scenario) -> str | None:
