@@ -99,16 +99,15 @@ def test_runs_with_their_own_gains_limits_and_windows_share_a_batch(comp):
     rng = np.random.default_rng(5 + comp)
     runs = [scen("hex-straight", 1, 20.0, **{"faults.delay_ms": 100.0, "faults.compensation": comp})]
     for seed in range(2, 6):
-        params = {**random_faults(rng), "faults.compensation": comp,
-                  "control.kp": float(rng.uniform(1.5, 4.0)), "control.ki": float(rng.uniform(1.0, 3.0)),
-                  "control.kpsi": float(rng.uniform(1.0, 3.0)), "control.vx_max_mps": float(rng.uniform(5.0, 9.0)),
-                  "control.vy_max_mps": float(rng.uniform(2.0, 5.0)), "control.w_max_radps": float(rng.uniform(0.8, 2.0)),
-                  "avoidance.d_safe_m": float(rng.uniform(2.0, 5.0)), "avoidance.hysteresis_m": float(rng.uniform(0.2, 2.0)),
-                  "avoidance.v_shift_mps": float(rng.uniform(1.5, 3.5)), "avoidance.look_ahead_s": float(rng.uniform(3.0, 8.0)),
-                  "avoidance.sensor_range_m": float(rng.uniform(8.0, 40.0)),
-                  "avoidance.maintenance_eps_m": float(rng.uniform(0.005, 0.05)),
-                  "leader.speed_mps": float(rng.uniform(1.5, 3.0)), "faults.stale_after_s": float(rng.uniform(0.1, 0.6)),
-                  "faults.compensation_max_s": float(rng.uniform(0.2, 1.0)), "init.spread_m": 6.0}
+        ranges = {"control.kp": (1.5, 4.0), "control.ki": (1.0, 3.0), "control.kpsi": (1.0, 3.0),
+                  "control.vx_max_mps": (5.0, 9.0), "control.vy_max_mps": (2.0, 5.0),
+                  "control.w_max_radps": (0.8, 2.0), "avoidance.d_safe_m": (2.0, 5.0),
+                  "avoidance.hysteresis_m": (0.2, 2.0), "avoidance.v_shift_mps": (1.5, 3.5),
+                  "avoidance.look_ahead_s": (3.0, 8.0), "avoidance.sensor_range_m": (8.0, 40.0),
+                  "avoidance.maintenance_eps_m": (0.005, 0.05), "leader.speed_mps": (1.5, 3.0),
+                  "faults.stale_after_s": (0.1, 0.6), "faults.compensation_max_s": (0.2, 1.0)}
+        params = {**random_faults(rng), "faults.compensation": comp, "init.spread_m": 6.0,
+                  **{k: float(rng.uniform(*r)) for k, r in ranges.items()}}
         runs.append(scen("hex-straight", seed, 20.0, **params))
     assert len({batch_key(s) for s in runs}) == 1
     assert_same_as_alone(runs)
