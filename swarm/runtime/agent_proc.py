@@ -259,8 +259,9 @@ class AgentShell:
         return node.pose.t_s + (self.loop.time() - self._pose_rx)
 
     # ---- publishing
-    def _mark_step(self) -> None:
-        mark = (time.perf_counter(), time.process_time())
+    def _mark_step(self, mark: tuple[float, float] | None = None) -> None:
+        if mark is None:
+            mark = (time.perf_counter(), time.process_time())
         if self._first_step is None:
             self._first_step = mark
         self._last_step = mark
@@ -485,6 +486,11 @@ class GroupWire:
         self._latest: dict[int, CommandReport] = {}
         self._fresh: set[int] = set()
         self._timer: asyncio.TimerHandle | None = None
+        # lockstep: the tick being gathered, who has its command, and who was not live
+        # when it began (the members are checked once a tick, not once a command: O(K))
+        self._seq = -1
+        self._have: set[int] = set()
+        self._dead: set[int] = set()
 
     def attach(self, cfg: RunConfig, node: AgentNode) -> None:
         """Join the run's batched wire (once per process; every agent's token comes after)."""
@@ -518,19 +524,41 @@ class GroupWire:
         for pose in batch.poses:
             self.shells[pose.uav].on_message("pose", pose, rx_ns, loop_ns)
 
-    def _live(self) -> list[int]:
-        return [u for u in self.group if self.shells[u].live]
+    def _not_live(self) -> set[int]:
+        return {u for u in self.group if not self.shells[u].live}
 
     def put_cmd(self, sh: AgentShell, cmd: CommandReport) -> None:
+        """One agent's command: the batch goes out once every live member has one (lockstep:
+        of this tick). Who is live is looked at when a tick (a period) begins, and again
+        when the batch would otherwise wait: when the members it counts are all in, or a
+        member sends the same tick again (the world repeated it)."""
         self._latest[cmd.uav] = cmd
         self._fresh.add(cmd.uav)
-        live = self._live()
-        if self.lockstep:
-            if all(u in self._latest and self._latest[u].seq == cmd.seq for u in live):
+        n = len(self.group)
+        if self.lockstep:  # a member's commands come in tick order; an older one (a member
+            # behind, answering a repeated tick) is not of the tick being gathered
+            if cmd.seq < self._seq:
+                return
+            if cmd.seq > self._seq:
+                self._seq, self._have, self._dead = cmd.seq, set(), self._not_live()
+            again = cmd.uav in self._have
+            self._have.add(cmd.uav)
+            if len(self._have) == n:
                 self._flush()
-        elif self._fresh.issuperset(live):
+            elif again or len(self._have) + len(self._dead) >= n:
+                self._dead = self._not_live()
+                if self._have.issuperset(u for u in self.group if u not in self._dead):
+                    self._flush()
+            return
+        if len(self._fresh) == n:
             self._flush()
-        elif self._timer is None:
+            return
+        if len(self._fresh) + len(self._dead) >= n:
+            self._dead = self._not_live()
+            if self._fresh.issuperset(u for u in self.group if u not in self._dead):
+                self._flush()
+                return
+        if self._timer is None:
             self._timer = sh.loop.call_later(self.period_s, self._flush)
 
     def _flush(self) -> None:
@@ -539,6 +567,8 @@ class GroupWire:
             self._timer = None
         cmds = tuple(self._latest[u] for u in self.group if u in self._latest and u in self._fresh)
         self._fresh.clear()
+        if not self.lockstep:
+            self._dead = self._not_live()  # once a period
         if cmds and self._pub is not None:
             seq = max(c.seq for c in cmds)
             self._pub.put(codec.encode(CommandBatch(seq, max(c.t_s for c in cmds), cmds)))
@@ -576,8 +606,9 @@ class Composer:
         if node.uav in self._ready or not node.lockstep_ready():
             return
         self._ready.add(node.uav)
-        live = sum(sh.live for sh in self.shells.values())
-        if live != len(core.nodes) or len(self._ready) < len(core.nodes):  # a member left: the run ends
+        if len(self._ready) < len(core.nodes):
+            return
+        if not all(sh.live for sh in self.shells.values()):  # a member left: the run ends
             return
         self._ready.clear()
         t0 = time.perf_counter()
@@ -585,10 +616,11 @@ class Composer:
         for nd, out in zip(core.nodes, outs, strict=True):
             self.shells[nd.uav]._publish(out)
         dt = time.perf_counter() - t0
+        mark = (time.perf_counter(), time.process_time())  # one clock reading for the group
         for nd in core.nodes:
             sh = self.shells[nd.uav]
             sh._step_s.append(dt)
-            sh._mark_step()
+            sh._mark_step(mark)
 
 
 def _rss_mb() -> float:
