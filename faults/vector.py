@@ -9,8 +9,9 @@ gives every message the fate :meth:`FaultLayer.transmit` gives it, to the last b
 (tests/test_multirun.py checks whole runs against the per-message layer).
 
 What it does not vectorize, it refuses (:func:`unsupported`): payload corruption (its
-bytes go through the codec) and head-of-line stalls (an in-order link's third stream);
-runs that use them are stepped one at a time by the per-message layer. Normal and
+bytes go through the codec); runs that use it are stepped one at a time by the
+per-message layer. Head-of-line stalls take the in-order link's third stream as the
+per-message layer does (three uniforms a message, 256 messages at a time). Normal and
 pareto jitter are vectorized over links but drawn per message through
 :func:`faults.models.delay_ms` itself (a Python float inverse CDF that numpy does not
 reproduce bit for bit).
@@ -29,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from faults.layer import _BLOCK, _N_U, _U_DELAY, _U_DUP, _U_GE, _U_LOSS, _U_REORDER, FaultLayer, _Link
-from faults.models import SQRT3, delay_ms
+from faults.models import SQRT3, delay_ms, hol_stall_ms
 from swarm.core.faults_config import LINK_COUNTERS, FaultsConfig
 
 EPS_S = 1e-9  # FaultBus's tolerance on a copy's due time, s
@@ -43,10 +44,8 @@ def unsupported(cfg: FaultsConfig | None) -> str | None:
         return None
     if cfg.processes:
         return "[[faults.process]] (kills and restarts)"
-    tables = [cfg.link.corrupt, cfg.link.hol] + [float(o.values.get(k, 0.0)) for o in cfg.links
-                                                 for k in ("corrupt", "hol")]
-    if any(v > 0.0 for v in tables) or any("preset" in o.values for o in cfg.links):
-        return "payload corruption or head-of-line stalls (faults.corrupt, faults.hol)"
+    if cfg.link.corrupt > 0.0 or any(float(o.values.get("corrupt", 0.0)) > 0.0 for o in cfg.links):
+        return "payload corruption (faults.corrupt: the flipped bytes go through the codec)"
     return None
 
 
@@ -90,8 +89,8 @@ class LinkArrays:
         self.L = L
         ps = [o.params for o in objs]
         for p in ps:
-            if p.corrupt > 0.0 or p.hol > 0.0:
-                raise ValueError("LinkArrays: corruption and head-of-line stalls are not vectorized")
+            if p.corrupt > 0.0:
+                raise ValueError("LinkArrays: payload corruption is not vectorized")
         self.counts = np.zeros((L, len(LINK_COUNTERS)), dtype=np.int64)
         clean = np.array([p.clean for p in ps], dtype=bool)
         self.clean = np.flatnonzero(clean)
@@ -126,6 +125,14 @@ class LinkArrays:
         self.p_gb = np.array([ges[i].p_gb for i in self.ge_rows.tolist()])  # type: ignore[union-attr]
         self.p_bg = np.array([ges[i].p_bg for i in self.ge_rows.tolist()])  # type: ignore[union-attr]
         self.bad = np.array([ges[i].bad for i in self.ge_rows.tolist()], dtype=bool)  # type: ignore[union-attr]
+        # in-order links (hol > 0): their third stream, three uniforms a message, and the
+        # time the last copy is due (no copy is due before it)
+        self.hol = col("hol")
+        self.hol_rows = np.flatnonzero(self.hol > 0.0)
+        self.H = np.empty((self.hol_rows.size, _BLOCK, 3))
+        self._hrow = np.full(nc.size, -1, dtype=np.int64)
+        self._hrow[self.hol_rows] = np.arange(self.hol_rows.size)
+        self.last_at = np.full(nc.size, -np.inf)
         self.U = np.empty((nc.size, _BLOCK, _N_U))
         self.Z = np.empty((nc.size, _BLOCK, 3))
         self._m = _BLOCK  # messages drawn from the current block (every link sends every tick)
@@ -156,6 +163,10 @@ class LinkArrays:
             rng = self.objs[li].rng
             self.U[row] = rng.random((_BLOCK, _N_U))
             self.Z[row] = rng.standard_normal((_BLOCK, 3))
+        for h, row in enumerate(self.hol_rows.tolist()):  # _Link.hol_draws
+            hrng = self.objs[int(self.nc[row])]._hrng
+            assert hrng is not None
+            self.H[h] = hrng.random((_BLOCK, 3))
         self._m = 0
 
     def transmit(self, k: int, now: float, x: np.ndarray, y: np.ndarray, psi: np.ndarray,
@@ -182,6 +193,7 @@ class LinkArrays:
                 self._refill()
             u = self.U[:, self._m]
             z = self.Z[:, self._m]
+            h = self.H[:, self._m] if self.hol_rows.size else None  # drawn whatever the fate
             self._m += 1
             lost = u[:, _U_LOSS] < self.loss
             if self.ge_rows.size:  # GilbertElliott.lost: the state before, then its move
@@ -200,13 +212,14 @@ class LinkArrays:
             cnt[nc[lost], _C["lost"]] += 1
             rows = np.flatnonzero(go)
             if rows.size:
-                parts.extend(self._survivors(k, now, rows, u, z, x, y, psi, a_m))
+                parts.extend(self._survivors(k, now, rows, u, z, h, x, y, psi, a_m))
         if not parts:
             return Copies(*(np.empty(0) for _ in Copies.FIELDS))
         return Copies.concat(parts)
 
     def _survivors(self, k: int, now: float, rows: np.ndarray, u: np.ndarray, z: np.ndarray,
-                   x: np.ndarray, y: np.ndarray, psi: np.ndarray, a_m: np.ndarray) -> list[Copies]:
+                   h: np.ndarray | None, x: np.ndarray, y: np.ndarray, psi: np.ndarray,
+                   a_m: np.ndarray) -> list[Copies]:
         """The copies of the messages of non-clean links ``rows`` (indices into ``nc``)
         that are neither lost nor cut."""
         li = self.nc[rows]
@@ -222,12 +235,46 @@ class LinkArrays:
         cnt = self.counts
         cnt[li[two], _C["duplicated"]] += 1
         cnt[li, _C["delivered"]] += 1 + two
-        out = [self._copies(k, now, li, now + self._delay(rows, ur, 0) * 1e-3, 0, xs, ys, ps, am)]
-        if two.any():
-            r2 = rows[two]
-            d2 = self._delay(r2, ur[two], 1)
-            out.append(self._copies(k, now, li[two], now + d2 * 1e-3, 1, xs[two], ys[two], ps[two], am[two]))
+        at0 = now + self._delay(rows, ur, 0) * 1e-3
+        at1 = now + self._delay(rows[two], ur[two], 1) * 1e-3 if two.any() else None
+        if h is not None:
+            at0, at1 = self._in_order(rows, h, two, at0, at1)
+        out = [self._copies(k, now, li, at0, 0, xs, ys, ps, am)]
+        if at1 is not None:
+            out.append(self._copies(k, now, li[two], at1, 1, xs[two], ys[two], ps[two], am[two]))
         return out
+
+    def _in_order(self, rows: np.ndarray, h: np.ndarray, two: np.ndarray, at0: np.ndarray,
+                  at1: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """In-order links among ``rows`` (FaultLayer.transmit's head-of-line model): the
+        first copy may stall (:func:`faults.models.hol_stall_ms`), and no copy is due
+        before the link's last one."""
+        hr = self._hrow[rows]
+        sel = np.flatnonzero(hr >= 0)
+        if not sel.size:
+            return at0, at1
+        at0 = at0.copy()
+        hs = h[hr[sel]]
+        stall = hs[:, 0] < self.hol[rows[sel]]
+        for pos in np.flatnonzero(stall).tolist():  # rare: one Python call each
+            i = int(sel[pos])
+            p = self._q[int(rows[i])]
+            at0[i] += 1e-3 * hol_stall_ms(float(hs[pos, 1]), float(hs[pos, 2]), fast_ms=p.hol_fast_ms,
+                                          fast_mean=p.hol_fast_mean, rto=p.hol_rto, rto_ms=p.hol_rto_ms,
+                                          backoff=p.hol_backoff)
+        self.counts[self.nc[rows[sel[stall]]], _C["stalled"]] += 1
+        r = rows[sel]
+        at0[sel] = np.maximum(at0[sel], self.last_at[r])  # max(at, last_at)
+        self.last_at[r] = at0[sel]
+        if at1 is not None:  # the duplicates, after their first copies
+            d = np.flatnonzero(two)  # positions in rows of the duplicated messages
+            pos1 = np.flatnonzero(hr[d] >= 0)
+            if pos1.size:
+                at1 = at1.copy()
+                rr = rows[d[pos1]]
+                at1[pos1] = np.maximum(at1[pos1], self.last_at[rr])
+                self.last_at[rr] = at1[pos1]
+        return at0, at1
 
     def _delay(self, rows: np.ndarray, ur: np.ndarray, j: int) -> np.ndarray:
         """Delay (ms) of copy ``j`` of the messages of non-clean links ``rows``:

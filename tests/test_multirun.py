@@ -60,6 +60,12 @@ def random_faults(rng):
         t["faults.partition"] = [{"t0_s": 2.0, "t1_s": 3.5, "from": [1]}]
     if rng.random() < 0.3:
         t["faults.link"] = [{"to_layers": [2], "delay_ms": 150.0, "loss": 0.2}]
+    if rng.random() < 0.4:  # an in-order link: head-of-line stalls (the TCP presets' model)
+        t["faults.hol"] = float(rng.choice([0.05, 0.3]))
+        t["faults.hol_rto"] = 0.3
+    elif rng.random() < 0.2:
+        t["faults.preset"] = "tcp-loss-5-2links"
+        t.pop("faults.loss_model")
     return t
 
 
@@ -71,10 +77,15 @@ def test_a_mixed_batch_with_link_faults_is_each_run_alone(name, comp):
     for seed in range(1, 7):
         params = {**random_faults(rng), "faults.compensation": comp, "init.spread_m": float(rng.choice([2.0, 12.0]))}
         runs.append(scen(name, seed, **params))
+    runs.append(scen(name, 8, **{"faults.delay_ms": 40.0, "faults.hol": 0.3, "faults.hol_rto": 0.3,
+                                 "faults.duplicate": 0.3, "faults.reorder": 0.3, "faults.jitter_ms": 30.0,
+                                 "faults.compensation": comp}))  # every kind of copy at once
     runs.append(scen(name, 9, **{"faults.delay_ms": 0.0, "faults.compensation": comp}))  # clean links
     assert len({batch_key(s) for s in runs}) == 1
     batched = assert_same_as_alone(runs)
-    assert {json.dumps(metrics_document(b)["faults"]["totals"]) for b in batched[:-1]}.__len__() > 1
+    totals = [metrics_document(b)["faults"]["totals"] for b in batched]
+    assert len({json.dumps(t) for t in totals[:-1]}) > 1
+    assert totals[-2]["stalled"] > 0 and totals[-2]["duplicated"] > 0 and totals[-1]["lost"] == 0
 
 
 def test_runs_with_their_own_obstacles_and_leader_paths_share_a_batch():
@@ -154,12 +165,12 @@ def test_what_cannot_share_a_batch():
     assert batch_key(base) != batch_key(scen("v-straight"))  # a fault layer or none
     assert batch_key(base) != batch_key(scen("v-straight", **{"faults.compensation": True}))
     assert batch_key(base) == batch_key(scen("v-circle", **{"faults.loss": 0.1}))  # own path and obstacles
+    assert batch_key(base) == batch_key(scen("v-straight", **{"faults.preset": "tcp-loss-5"}))  # stalls
     assert batch_key(base) != batch_key(scen("hex-straight", **{"faults.loss": 0.1}))  # another formation
     assert batch_key(base) == batch_key(scen("v-straight", **{"leader.speed_mps": 3.0, "faults.loss": 0.1}))
     assert batch_key(base) != batch_key(scen("v-straight", duration=9.0, **{"faults.loss": 0.1}))
     for params, why in (({"safety.enabled": True}, "safety filter"),
                         ({"faults.corrupt": 0.1}, "corruption"),
-                        ({"faults.hol": 0.05}, "head-of-line"),
                         ({"faults.process": [{"uav": 2, "kill_at_s": 3.0}]}, "process")):
         s = scen("v-straight", **params)
         assert batch_key(s) is None

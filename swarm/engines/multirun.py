@@ -17,8 +17,8 @@ tests/test_multirun.py).
 
 The tick is the in-process engine's (docs/ALGORITHM.md §9): own state, sensing, the
 leader states due, the step, the states sent, the record, the world's step. A run the
-batch cannot fly exactly (the safety filter, process faults, payload corruption,
-head-of-line stalls: :func:`unbatchable`) is flown alone by the in-process engine.
+batch cannot fly exactly (the safety filter, process faults, payload corruption:
+:func:`unbatchable`) is flown alone by the in-process engine.
 """
 
 from __future__ import annotations
