@@ -18,6 +18,7 @@ from swarm.engines.inproc import run_inprocess
 from swarm.engines.multirun import _Union, batch_key, max_runs, run_batch, unbatchable
 from swarm.experiment import load_experiment, plan_units, run_experiment, scenario_for
 from swarm.output.rundir import metrics_document
+from world.neighbors import NeighborSensor
 
 RECORDED = ("t", "x", "y", "psi", "mode", "slot", "target", "a_m", "clearance", "cmd", "age", "safety")
 
@@ -124,6 +125,37 @@ def test_runs_with_their_own_gains_limits_and_windows_share_a_batch(comp):
     assert_same_as_alone(runs)
 
 
+@pytest.mark.parametrize("name", ["hex-straight", "v-circle"])
+def test_a_batch_with_the_safety_filter_on(name):
+    """Each UAV senses (and keeps its distance from) the UAVs of its own run only: the runs
+    overlap in space, and a run alone is the same."""
+    rng = np.random.default_rng(13)
+    runs = [scen(name, seed, 15.0, **{"safety.enabled": True, "init.spread_m": sp, **random_faults(rng)})
+            for seed, sp in ((1, 15.0), (2, 15.0), (3, 6.0), (4, 20.0))]
+    assert len({batch_key(s) for s in runs}) == 1
+    batched = assert_same_as_alone(runs)
+    assert any((b.recorder.safety > 0).any() for b in batched)  # the filter acted
+    assert batch_key(runs[0]) != batch_key(scen(name, 1, 15.0, **{"safety.enabled": True, "safety.gamma": 2.0,
+                                                                    **random_faults(rng)}))
+
+
+@pytest.mark.parametrize("n", [5, 60])  # every pair of a group; a k-d tree (SMALL_N = 48)
+def test_neighbour_sensing_of_groups_is_each_group_alone(n):
+    rng = np.random.default_rng(n)
+    R = 3
+    p = rng.uniform(0.0, 40.0, (R * n, 2))  # the groups share the same square: they overlap
+    union = NeighborSensor(R * n, 10.0, group_size=n)
+    for _ in range(3):
+        i, j = union.sense(p)
+        assert i.size and np.array_equal(i // n, j // n)
+        for r in range(R):
+            alone = NeighborSensor(n, 10.0)
+            ia, ja = alone.sense(p[r * n:(r + 1) * n])
+            sel = i // n == r
+            assert np.array_equal(i[sel] - r * n, ia) and np.array_equal(j[sel] - r * n, ja)
+        p = p + rng.normal(0.0, 0.5, p.shape)
+
+
 def test_a_batch_without_a_fault_layer_and_a_moving_obstacle():
     runs = [scen("crossing", seed, duration=10.0, **{"init.spread_m": sp}) for seed, sp in
             ((1, 0.0), (2, 8.0), (3, 15.0))]
@@ -169,8 +201,7 @@ def test_what_cannot_share_a_batch():
     assert batch_key(base) != batch_key(scen("hex-straight", **{"faults.loss": 0.1}))  # another formation
     assert batch_key(base) == batch_key(scen("v-straight", **{"leader.speed_mps": 3.0, "faults.loss": 0.1}))
     assert batch_key(base) != batch_key(scen("v-straight", duration=9.0, **{"faults.loss": 0.1}))
-    for params, why in (({"safety.enabled": True}, "safety filter"),
-                        ({"faults.corrupt": 0.1}, "corruption"),
+    for params, why in (({"faults.corrupt": 0.1}, "corruption"),
                         ({"faults.process": [{"uav": 2, "kill_at_s": 3.0}]}, "process")):
         s = scen("v-straight", **params)
         assert batch_key(s) is None

@@ -22,8 +22,13 @@ SMALL_N = 48  # below this many UAVs, every pair is tested each tick (no tree)
 class NeighborSensor:
     """Neighbour sensing of N UAVs within ``range_m``; ``skin_m``: the Verlet list's margin."""
 
-    def __init__(self, n: int, range_m: float, skin_m: float | None = None) -> None:
+    def __init__(self, n: int, range_m: float, skin_m: float | None = None, *,
+                 group_size: int | None = None) -> None:
+        """``group_size``: the UAVs are consecutive groups of this many that never sense
+        each other (a batch of runs, :mod:`swarm.engines.multirun`); default one group."""
         self.n = n
+        self.group_size = group_size if group_size is not None else max(1, n)
+        g = self.group_size
         self.range_m = float(range_m)
         self.skin_m = float(skin_m) if skin_m is not None else max(2.0, 0.5 * self.range_m)
         self._r2 = self.range_m * self.range_m
@@ -32,9 +37,9 @@ class NeighborSensor:
         self.rebuilds = 0
         # the last tick's candidates, which of them were within range (bytes) and the pairs
         self._last: tuple[np.ndarray, bytes, np.ndarray, np.ndarray] | None = None
-        if n < SMALL_N:
-            iu = np.triu_indices(n, 1)
-            self._cand = np.stack(iu, -1).astype(np.int64)
+        if g < SMALL_N:  # every pair of each group
+            iu = np.stack(np.triu_indices(g, 1), -1).astype(np.int64)
+            self._cand = np.concatenate([iu + r * g for r in range(max(1, n // g))]) if n else iu[:0]
         self._set_columns()
 
     def _set_columns(self) -> None:
@@ -43,7 +48,7 @@ class NeighborSensor:
         self._c0, self._c1 = self._cand[:, 0].copy(), self._cand[:, 1].copy()
 
     def _candidates(self, p: Array) -> np.ndarray:
-        if self.n < SMALL_N:
+        if self.group_size < SMALL_N:
             return self._cand
         b = self._built_at
         if b is not None:
@@ -53,7 +58,10 @@ class NeighborSensor:
                 return self._cand
         from scipy.spatial import cKDTree  # imported here: only with the filter on, above SMALL_N
 
-        self._cand = cKDTree(p).query_pairs(self.range_m + self.skin_m, output_type="ndarray")
+        cand = cKDTree(p).query_pairs(self.range_m + self.skin_m, output_type="ndarray")
+        if self.group_size < self.n:  # pairs within a group only
+            cand = cand[cand[:, 0] // self.group_size == cand[:, 1] // self.group_size]
+        self._cand = cand
         self._set_columns()
         self._built_at = p.copy()
         self.rebuilds += 1

@@ -17,8 +17,9 @@ tests/test_multirun.py).
 
 The tick is the in-process engine's (docs/ALGORITHM.md §9): own state, sensing, the
 leader states due, the step, the states sent, the record, the world's step. A run the
-batch cannot fly exactly (the safety filter, process faults, payload corruption:
-:func:`unbatchable`) is flown alone by the in-process engine.
+batch cannot fly exactly (process faults, payload corruption: :func:`unbatchable`) is
+flown alone by the in-process engine. With the safety filter on, each UAV senses the
+other UAVs of its own run only (:class:`world.neighbors.NeighborSensor` ``group_size``).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from faults.vector import Copies, LinkArrays, round_of, unsupported
 from swarm.core.agent import AgentBatch
 from swarm.core.agent.batch import AgentParams
 from swarm.core.agent.leaders import LeaderCache
+from swarm.core.agent.safety import Neighbors, SafetyParams
 from swarm.core.config import Scenario
 from swarm.core.errors import check_interrupted
 from swarm.core.formation import Formation
@@ -44,6 +46,7 @@ from swarm.engines.bus import DirectBus
 from swarm.engines.inproc import PROGRESS_EVERY, finish_run
 from world.dynamics import saturation_bounds
 from world.ledger import RunLedger
+from world.neighbors import NeighborSensor
 from world.recorder import Recorder
 from world.result import RunResult
 from world.sim import WorldSim, initial_state, n_ticks
@@ -62,8 +65,6 @@ def max_runs(s: Scenario) -> int:
 
 def unbatchable(s: Scenario) -> str | None:
     """Why ``s`` cannot be flown in a batch of runs (None: it can)."""
-    if s.safety.enabled:
-        return "the safety filter (it senses the other UAVs of its own run)"
     return unsupported(s.faults)
 
 
@@ -80,10 +81,12 @@ def batch_key(s: Scenario) -> str | None:
     # the agent's switches (its numbers may differ: AgentBatch's row_params)
     switches = (s.control.anti_windup, s.avoidance.maintenance, s.avoidance.heading_in_avoidance,
                 fc is None, fc is not None and fc.compensation)
+    # the safety filter: one for the batch (its parameters and the neighbours' range shared)
+    safety = (SafetyParams.for_scenario(s), s.safety.sensor_range_m) if s.safety.enabled else None
     # polygons are padded to the batch's most vertices: runs share a batch only with the
     # same most (padding is not known to change nothing)
     vmax = max((len(o.vertices) for o in s.obstacle if o.shape == "polygon"), default=0)
-    return repr((f.to_toml_dict(), f.root, s.duration_s, s.dt_s, switches, vmax))
+    return repr((f.to_toml_dict(), f.root, s.duration_s, s.dt_s, switches, safety, vmax))
 
 
 class _Union:
@@ -224,6 +227,8 @@ def run_batch(scenarios: Sequence[Scenario], *, record: bool = True,
     R, n = len(scenarios), f.n
     u = _Union(f, R)
     sim = WorldSim(s0, u.formation, record=False)
+    if sim.neighbor_sensor is not None:  # the safety filter's input: each run's own UAVs
+        sim.neighbor_sensor = NeighborSensor(R * n, s0.safety.sensor_range_m, group_size=n)
     for r, s in enumerate(scenarios):  # each run's own initial state, as WorldSim draws it
         p, psi = initial_state(s, f, np.random.default_rng(s.seed))
         sim.p[r * n:(r + 1) * n] = p
@@ -282,6 +287,10 @@ def run_batch(scenarios: Sequence[Scenario], *, record: bool = True,
         trig = sim.heading_trig()
         batch.on_pose(sim.p, sim.psi, trig)
         batch.on_obstacles(sim.obstacles, sensed)
+        nb = sim.sense_neighbors()
+        if nb is not None:  # as run_inprocess hands them over
+            i, j = nb
+            batch.on_neighbors(Neighbors(i, sim.p.take(j, 0), sim.v.take(j, 0)))
         if links is not None:
             links.deliver(k, batch.leaders, params.compensation)
         else:
