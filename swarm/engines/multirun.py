@@ -71,9 +71,9 @@ def unbatchable(s: Scenario) -> str | None:
 def batch_key(s: Scenario) -> str | None:
     """Runs with equal keys can share a batch; None for a run that cannot be batched.
 
-    The key holds what the batch shares: the formation, time and step, and the agent's
+    The key holds what the batch shares: the formation, time and step, the agent's
     switches (anti-windup, maintenance, heading in avoidance, a fault layer or none, delay
-    compensation)."""
+    compensation) and, with the safety filter on, its parameters."""
     if unbatchable(s) is not None:
         return None
     f = s.flight_formation
@@ -84,7 +84,7 @@ def batch_key(s: Scenario) -> str | None:
     # the safety filter: one for the batch (its parameters and the neighbours' range shared)
     safety = (SafetyParams.for_scenario(s), s.safety.sensor_range_m) if s.safety.enabled else None
     # polygons are padded to the batch's most vertices: runs share a batch only with the
-    # same most (padding is not known to change nothing)
+    # same most (that padding leaves a clearance's last bit alone is not checked)
     vmax = max((len(o.vertices) for o in s.obstacle if o.shape == "polygon"), default=0)
     return repr((f.to_toml_dict(), f.root, s.duration_s, s.dt_s, switches, safety, vmax))
 
@@ -117,7 +117,6 @@ class _FaultLinks:
     def __init__(self, u: _Union, scenarios: Sequence[Scenario]) -> None:
         f = u.f
         ids = f.ids
-        self.u = u
         layers = [FaultLayer.for_formation(s.faults, f, s.seed) for s in scenarios]  # type: ignore[arg-type]
         n = u.n
         spec = [(r, ids[snd - r * n], ids[rcv - r * n]) for r, snd, rcv in u.links]
@@ -133,7 +132,6 @@ class _FaultLinks:
         self.col0 = np.where(li[rcv, 0] == self.snd, 0, 1)
         self.both = (li[rcv, 0] == self.snd) & (li[rcv, 1] == self.snd)
         self.queue: dict[int, list[Copies]] = {}
-        self.rejected = 0
 
     def publish(self, k: int, t: float, p: Array, psi: Array, a_m: Array) -> None:
         s = self.snd
