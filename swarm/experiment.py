@@ -298,10 +298,16 @@ def run_experiment(exp: Experiment, out: Path, jobs: int = 2, progress: bool = T
             print(f"{exp.name}: {len(specs) - len(todo)} of {len(specs)} runs already finished, "
                   f"{len(todo)} to run", file=sys.stderr)
         if pool is not None and slots is not None:
+            units = plan_units(todo, batch, slots())
+            if progress and batch > 1:
+                many = [u for u in units if len(u) > 1]
+                print(f"{exp.name}: {sum(len(u) for u in many)} runs in {len(many)} batches of up to "
+                      f"{max((len(u) for u in many), default=0)}, {len(units) - len(many)} alone",
+                      file=sys.stderr)
             bar = stack.enter_context(tqdm(total=len(specs), initial=len(specs) - len(todo), desc=exp.name,
                                            unit="run", disable=not progress, file=sys.stderr,
                                            dynamic_ncols=True))
-            _sweep(pool, slots, remote, plan_units(todo, batch, slots()), rundir, bar, failures)
+            _sweep(pool, slots, remote, units, rundir, bar, failures)
     rows = []
     for spec in specs:
         p = rundir / f"{spec['run_id']}.json"
