@@ -177,33 +177,8 @@ class _FaultLinks:
             rows = np.concatenate([rows, rows[both]])
             cols = np.concatenate([cols, np.ones(int(both.sum()), dtype=cols.dtype)])
             e = np.concatenate([e, e[both]])
-        newer = ld.seq[rows, cols] < c.seq[e]
-        if not newer.any():
-            return
-        rows, cols, e = rows[newer], cols[newer], e[newer]
-        x, y, psi, t = c.x[e], c.y[e], c.psi[e], c.t_s[e]
-        if compensation:  # LeaderCache.on_state's rates from the held and the new state
-            dt = t - ld.t[rows, cols]
-            ok = ld.have[rows, cols] & np.isfinite(dt) & (dt > 0.0)
-            vx = np.zeros(rows.size)
-            vy = np.zeros(rows.size)
-            w = np.zeros(rows.size)
-            if ok.any():
-                r, cc, d = rows[ok], cols[ok], dt[ok]
-                vx[ok] = (x[ok] - ld.p[cc, r, 0]) / d
-                vy[ok] = (y[ok] - ld.p[cc, r, 1]) / d
-                w[ok] = ((psi[ok] - ld.psi[cc, r] + math.pi) % (2.0 * math.pi) - math.pi) / d
-            ld.v[cols, rows, 0] = vx
-            ld.v[cols, rows, 1] = vy
-            ld.w[cols, rows] = w
-        ld.p[cols, rows, 0] = x
-        ld.p[cols, rows, 1] = y
-        ld.psi[cols, rows] = psi
-        ld.a[cols, rows] = c.a_m[e]
-        ld.t[rows, cols] = t
-        ld.seq[rows, cols] = c.seq[e]
-        ld.have[rows, cols] = True
-        ld.trig_ok = False
+        ld.on_cells(rows, cols, np.stack([c.x[e], c.y[e]], -1), c.psi[e], c.a_m[e], c.t_s[e], c.seq[e],
+                    compensation=compensation)
 
     def counters(self, r: int) -> dict[str, dict[str, int]]:
         sel = np.flatnonzero(self.run == r).tolist()

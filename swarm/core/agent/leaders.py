@@ -197,6 +197,25 @@ class LeaderCache:
         self.seq[r, c] = seq[g]
         self.have[r, c] = True
 
+    def on_cells(self, r: np.ndarray, c: np.ndarray, p: Array, psi: Array, a_m: Array, t_s: Array,
+                 seq: np.ndarray, *, compensation: bool = False) -> None:
+        """Bulk form of :meth:`on_state` on cells (row ``r``, column ``c``), at most one
+        state each (positions ``p`` (k, 2), ...): a cell takes its state if it is newer than
+        the one it holds (a batch of runs, :mod:`swarm.engines.multirun`)."""
+        newer = self.seq[r, c] < seq
+        if not newer.any():
+            return
+        r, c, p, psi, a_m, t_s, seq = r[newer], c[newer], p[newer], psi[newer], a_m[newer], t_s[newer], seq[newer]
+        if compensation:
+            self._estimate_rates(r, c, p, psi, t_s)
+        self.lp[r, c] = p
+        self.lpsi[r, c] = psi
+        self.la[r, c] = a_m
+        self.t[r, c] = t_s
+        self.seq[r, c] = seq
+        self.have[r, c] = True
+        self.trig_ok = False
+
     def _estimate_rates(self, r: np.ndarray, c: np.ndarray, p: Array, psi: Array,
                         t: Array) -> None:
         """Leader velocity (m/s) and yaw rate (rad/s) from the held and the new state."""
