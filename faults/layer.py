@@ -40,6 +40,9 @@ SALT = 0xFA17
 _U_LOSS, _U_GE, _U_DUP, _U_DELAY, _U_REORDER, _U_CORRUPT = 0, 1, 2, 3, 5, 7
 _N_U = 9  # delay, reorder and corrupt have one draw per copy (two copies at most)
 _BLOCK = 256  # messages' worth of draws taken from a link's stream at once
+# a copy due at ``deliver_at`` is handed over at the first tick k with
+# deliver_at <= t_k - dt + DUE_EPS_S (swarm.engines.bus.FaultBus, faults.vector), s
+DUE_EPS_S = 1e-9
 
 
 @dataclass(frozen=True)

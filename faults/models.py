@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from statistics import NormalDist
+from typing import Any
 
 import numpy as np
 
@@ -168,9 +169,13 @@ def perturb_state(msg: StateMsg, z: np.ndarray | tuple[float, float, float], *,
     bx, by = bias_pos_m
     if noise_pos_m == 0.0 and noise_psi_rad == 0.0 and bx == 0.0 and by == 0.0:
         return msg
-    return dataclasses.replace(
-        msg,
-        x_m=msg.x_m + bx + noise_pos_m * float(z[0]),
-        y_m=msg.y_m + by + noise_pos_m * float(z[1]),
-        psi_rad=msg.psi_rad + noise_psi_rad * float(z[2]),
-    )
+    x, y, psi = perturbed(msg.x_m, msg.y_m, msg.psi_rad, float(z[0]), float(z[1]), float(z[2]),
+                          noise_pos_m=noise_pos_m, bias_x_m=bx, bias_y_m=by, noise_psi_rad=noise_psi_rad)
+    return dataclasses.replace(msg, x_m=x, y_m=y, psi_rad=psi)
+
+
+def perturbed(x: Any, y: Any, psi: Any, z0: Any, z1: Any, z2: Any, *, noise_pos_m: Any, bias_x_m: Any,
+              bias_y_m: Any, noise_psi_rad: Any) -> tuple[Any, Any, Any]:
+    """:func:`perturb_state`'s arithmetic on numbers or, elementwise, on arrays (the same
+    operations in the same order: faults.vector applies it to many links at once)."""
+    return (x + bias_x_m + noise_pos_m * z0, y + bias_y_m + noise_pos_m * z1, psi + noise_psi_rad * z2)

@@ -29,11 +29,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from faults.layer import _BLOCK, _N_U, _U_DELAY, _U_DUP, _U_GE, _U_LOSS, _U_REORDER, FaultLayer, _Link
-from faults.models import SQRT3, delay_ms, hol_stall_ms
+from faults.layer import (
+    _BLOCK,
+    _N_U,
+    _U_DELAY,
+    _U_DUP,
+    _U_GE,
+    _U_LOSS,
+    _U_REORDER,
+    DUE_EPS_S,
+    FaultLayer,
+    _Link,
+)
+from faults.models import delay_ms, hol_stall_ms, perturbed, uniform_jitter_ms
 from swarm.core.faults_config import LINK_COUNTERS, FaultsConfig
 
-EPS_S = 1e-9  # FaultBus's tolerance on a copy's due time, s
 _C = {name: i for i, name in enumerate(LINK_COUNTERS)}
 _CONST, _UNIFORM, _PER_MESSAGE = 0, 1, 2  # how a link's delay is drawn
 
@@ -227,9 +237,10 @@ class LinkArrays:
         if self.any_perturb:  # perturb_state: x + bias + noise z, and the heading
             pr = self.perturbs[rows]
             zr = z[rows]
-            xs = np.where(pr, xs + self.bx[rows] + self.noise[rows] * zr[:, 0], xs)
-            ys = np.where(pr, ys + self.by[rows] + self.noise[rows] * zr[:, 1], ys)
-            ps = np.where(pr, ps + self.noise_psi[rows] * zr[:, 2], ps)
+            px, py, pp = perturbed(xs, ys, ps, zr[:, 0], zr[:, 1], zr[:, 2], noise_pos_m=self.noise[rows],
+                                   bias_x_m=self.bx[rows], bias_y_m=self.by[rows],
+                                   noise_psi_rad=self.noise_psi[rows])
+            xs, ys, ps = np.where(pr, px, xs), np.where(pr, py, ys), np.where(pr, pp, ps)
         ur = u[rows]
         two = ur[:, _U_DUP] < self.dup[rows]
         cnt = self.counts
@@ -284,7 +295,7 @@ class LinkArrays:
         if self.any_uni:
             un = self.uni[rows]
             if un.any():  # max(delay + (2 u - 1) sqrt(3) J, 0)
-                d[un] = np.maximum(d[un] + (2.0 * uj[un] - 1.0) * SQRT3 * self.jitter_ms[rows][un], 0.0)
+                d[un] = np.maximum(d[un] + uniform_jitter_ms(uj[un], self.jitter_ms[rows][un]), 0.0)
         if self.per_msg.size:
             kind = self.kind[rows]
             for pos in np.flatnonzero(kind == _PER_MESSAGE).tolist():
@@ -305,10 +316,10 @@ class LinkArrays:
     def due_tick(self, at: np.ndarray) -> np.ndarray:
         """The first tick k whose ``k dt - dt + 1e-9`` (as FaultBus computes it) is >= ``at``."""
         dt = self.dt
-        kd = np.floor((at - EPS_S) / dt).astype(np.int64) + 1
+        kd = np.floor((at - DUE_EPS_S) / dt).astype(np.int64) + 1
         for _ in range(2):  # the estimate is off by at most one either way
-            kd = np.where((kd.astype(float) * dt - dt) + EPS_S < at, kd + 1, kd)
-            kd = np.where(((kd - 1).astype(float) * dt - dt) + EPS_S >= at, kd - 1, kd)
+            kd = np.where((kd.astype(float) * dt - dt) + DUE_EPS_S < at, kd + 1, kd)
+            kd = np.where(((kd - 1).astype(float) * dt - dt) + DUE_EPS_S >= at, kd - 1, kd)
         return kd
 
     # ------------------------------------------------------------ metrics

@@ -18,15 +18,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from faults.layer import DelayQueue, FaultLayer, usable
+from faults.layer import DUE_EPS_S, DelayQueue, FaultLayer, usable
 from swarm.core.agent import AgentBatch, StepOutput
 from swarm.core.faults_config import FaultsConfig
 from swarm.core.formation import Formation, Links
 from swarm.core.geometry import Array
 from swarm.core.messages import StateMsg
 from swarm.wire import codec
-
-_EPS_S = 1e-9
 
 
 class DirectBus:
@@ -112,7 +110,7 @@ class FaultBus:
     def deliver(self, batch: AgentBatch, t: float, alive: np.ndarray) -> None:
         """Hand every message due by tick time ``t`` to its live receiver."""
         f = self.f
-        for d in self.queue.pop_due(t - self.dt + _EPS_S):
+        for d in self.queue.pop_due(t - self.dt + DUE_EPS_S):
             ri = f.index(d.receiver)
             if not alive[ri]:
                 continue
