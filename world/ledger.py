@@ -88,8 +88,12 @@ class RunLedger:
         rows = stale & self.alive & self.follower
         self.stale_ticks += rows
         for i in np.flatnonzero(rows != self._was_stale):
-            self.event(t, f"uav {self.ids[i]}: leader link " + ("stale" if rows[i] else "fresh again"))
+            self.stale_changed(t, int(i), bool(rows[i]))
         self._was_stale = rows
+
+    def stale_changed(self, t: float, i: int, stale: bool) -> None:
+        """Follower index ``i``'s leader link became stale (or fresh again) at ``t``: the event."""
+        self.event(t, f"uav {self.ids[i]}: leader link " + ("stale" if stale else "fresh again"))
 
     def reject(self, kind: str, n: int = 1) -> None:
         self.rejected[kind] += n

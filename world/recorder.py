@@ -111,6 +111,25 @@ def nominal_slots(p_root: Array, psi_root: float, rel_slots: Array) -> Array:
     return out
 
 
+def nominal_slots_many(p_roots: Array, psi_roots: Array, rel_slots: Array) -> Array:
+    """:func:`nominal_slots` of R roots at once (R, N, 2), with its arithmetic (math's cos
+    and sin, the same operations in the same order): a batch of runs."""
+    ang = psi_roots.tolist()
+    c = np.array([math.cos(v) for v in ang])[:, None]
+    s = np.array([math.sin(v) for v in ang])[:, None]
+    out = np.empty((len(ang), *rel_slots.shape))
+    out[..., 0] = p_roots[:, 0, None] + c * rel_slots[:, 0] - s * rel_slots[:, 1]
+    out[..., 1] = p_roots[:, 1, None] + s * rel_slots[:, 0] + c * rel_slots[:, 1]
+    return out
+
+
+def clearance_min(clearance: Array | None) -> Array | None:
+    """Each UAV's closest obstacle clearance (N,) of the (N, M) clearances (None: no obstacle)."""
+    if clearance is None:
+        return None
+    return clearance[:, 0] if clearance.shape[1] == 1 else clearance.min(axis=1)
+
+
 def root_frame(f: Formation, r: int, p: Array, psi: Array) -> tuple[Array, float]:
     """Where the formation's root would be (position, heading) if UAV index ``r`` flies its
     slot: r's state moved back by its slot (the root's own state when ``r`` is the root)."""

@@ -26,7 +26,7 @@ from swarm.core.geometry import Array
 from swarm.core.obstacles import ObstacleMotion
 from world.dynamics import heading_trig, integrate, saturate, saturation_bounds
 from world.neighbors import NeighborSensor
-from world.recorder import Recorder, nominal_slots, root_frame
+from world.recorder import Recorder, clearance_min, nominal_slots, root_frame
 
 
 def initial_state(s: Scenario, f: Formation, rng: np.random.Generator) -> tuple[Array, Array]:
@@ -113,11 +113,8 @@ class WorldSim:
             slot = nominal_slots(self.p[root], float(self.psi[root]), self.rel_slots)
         else:
             slot = nominal_slots(*root_frame(f, root, self.p, self.psi), self.rel_slots)
-        if clearance is None:
-            cm = None
-        else:
-            cm = clearance[:, 0] if clearance.shape[1] == 1 else clearance.min(axis=1)
-        self.recorder.record(self.t, self.p, self.psi, mode, slot, target, a_m, cm, cmd, age, safety)
+        self.recorder.record(self.t, self.p, self.psi, mode, slot, target, a_m, clearance_min(clearance), cmd,
+                             age, safety)
 
     def heading_trig(self) -> Array:
         """(N, 2) cos and sin of every UAV's heading now: what :meth:`advance` integrates

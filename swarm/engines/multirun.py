@@ -25,7 +25,6 @@ other UAVs of its own run only (:class:`world.neighbors.NeighborSensor` ``group_
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -47,7 +46,7 @@ from swarm.engines.inproc import PROGRESS_EVERY, finish_run
 from world.dynamics import saturation_bounds
 from world.ledger import RunLedger
 from world.neighbors import NeighborSensor
-from world.recorder import Recorder
+from world.recorder import Recorder, clearance_min, nominal_slots_many
 from world.result import RunResult
 from world.sim import WorldSim, initial_state, n_ticks
 
@@ -246,7 +245,6 @@ def run_batch(scenarios: Sequence[Scenario], *, record: bool = True,
     rec = Recorder(K, R * n, s0.dt_s) if record else None
     rel = f.rel_slots
     roots = u.roots
-    slot = np.empty((R, n, 2))
     follower = np.tile(ledgers[0].follower, R)
     stale_ticks = np.zeros(R * n, dtype=np.int64)
     was_stale = np.zeros(R * n, dtype=bool)
@@ -279,23 +277,12 @@ def run_batch(scenarios: Sequence[Scenario], *, record: bool = True,
             rows = out.stale.any(axis=1) & follower
             stale_ticks += rows
             for i in np.flatnonzero(rows != was_stale).tolist():
-                ledgers[i // n].event(t, f"uav {f.ids[i % n]}: leader link "
-                                      + ("stale" if rows[i] else "fresh again"))
+                ledgers[i // n].stale_changed(t, i % n, bool(rows[i]))
             was_stale = rows
-        if rec is not None:  # WorldSim.record: the slots from each run's root (nominal_slots)
-            pr = sim.p[roots]
-            cs = [math.cos(v) for v in sim.psi[roots].tolist()]
-            sn = [math.sin(v) for v in sim.psi[roots].tolist()]
-            c = np.array(cs)[:, None]
-            s_ = np.array(sn)[:, None]
-            slot[..., 0] = pr[:, 0, None] + c * rel[:, 0] - s_ * rel[:, 1]
-            slot[..., 1] = pr[:, 1, None] + s_ * rel[:, 0] + c * rel[:, 1]
-            if clearance is None:
-                cm = None
-            else:
-                cm = clearance[:, 0] if clearance.shape[1] == 1 else clearance.min(axis=1)
-            rec.record(t, sim.p, sim.psi, out.mode, slot.reshape(R * n, 2), out.target, out.a_m, cm, out.cmd,
-                       out.age_s, out.safety)
+        if rec is not None:  # WorldSim.record: the slots from each run's root
+            slot = nominal_slots_many(sim.p[roots], sim.psi[roots], rel)
+            rec.record(t, sim.p, sim.psi, out.mode, slot.reshape(R * n, 2), out.target, out.a_m,
+                       clearance_min(clearance), out.cmd, out.age_s, out.safety)
         sim.advance(out.cmd, trig)
         if k % PROGRESS_EVERY == 0:
             check_interrupted()

@@ -527,6 +527,17 @@ class GroupWire:
     def _not_live(self) -> set[int]:
         return {u for u in self.group if not self.shells[u].live}
 
+    def _complete(self, got: set[int], recheck: bool = False) -> bool:
+        """Every live member is in ``got``. Who is live is looked at again only when the
+        members counted are all in (or ``recheck``): O(1) a command, O(K) a tick."""
+        n = len(self.group)
+        if len(got) == n:
+            return True
+        if recheck or len(got) + len(self._dead) >= n:
+            self._dead = self._not_live()
+            return got.issuperset(u for u in self.group if u not in self._dead)
+        return False
+
     def put_cmd(self, sh: AgentShell, cmd: CommandReport) -> None:
         """One agent's command: the batch goes out once every live member has one (lockstep:
         of this tick). Who is live is looked at when a tick (a period) begins, and again
@@ -534,7 +545,6 @@ class GroupWire:
         member sends the same tick again (the world repeated it)."""
         self._latest[cmd.uav] = cmd
         self._fresh.add(cmd.uav)
-        n = len(self.group)
         if self.lockstep:  # a member's commands come in tick order; an older one (a member
             # behind, answering a repeated tick) is not of the tick being gathered
             if cmd.seq < self._seq:
@@ -543,22 +553,12 @@ class GroupWire:
                 self._seq, self._have, self._dead = cmd.seq, set(), self._not_live()
             again = cmd.uav in self._have
             self._have.add(cmd.uav)
-            if len(self._have) == n:
+            if self._complete(self._have, again):
                 self._flush()
-            elif again or len(self._have) + len(self._dead) >= n:
-                self._dead = self._not_live()
-                if self._have.issuperset(u for u in self.group if u not in self._dead):
-                    self._flush()
             return
-        if len(self._fresh) == n:
+        if self._complete(self._fresh):
             self._flush()
-            return
-        if len(self._fresh) + len(self._dead) >= n:
-            self._dead = self._not_live()
-            if self._fresh.issuperset(u for u in self.group if u not in self._dead):
-                self._flush()
-                return
-        if self._timer is None:
+        elif self._timer is None:
             self._timer = sh.loop.call_later(self.period_s, self._flush)
 
     def _flush(self) -> None:
