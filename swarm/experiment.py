@@ -177,10 +177,15 @@ def execute(spec: dict[str, Any], scenario: Scenario | None = None) -> dict[str,
         row = _row(spec, s)
     out = {"spec": spec, "row": row}
     if scenario is not None:
-        from swarm.cluster import worker_address
-
-        out["worker"], out["worker_pid"] = worker_address(), os.getpid()
+        _stamp_worker(out)
     return out
+
+
+def _stamp_worker(out: dict[str, Any]) -> None:
+    """A stored result run on a Dask worker says which one (not columns of results.csv)."""
+    from swarm.cluster import worker_address
+
+    out["worker"], out["worker_pid"] = worker_address(), os.getpid()
 
 
 def execute_batch(specs: list[dict[str, Any]], scenarios: list[Scenario], remote: bool = False
@@ -197,20 +202,19 @@ def execute_batch(specs: list[dict[str, Any]], scenarios: list[Scenario], remote
     for spec, r in zip(specs, results, strict=True):
         out = {"spec": spec, "row": summarize(spec, metrics_document(r)), "batch": len(specs)}
         if remote:
-            from swarm.cluster import worker_address
-
-            out["worker"], out["worker_pid"] = worker_address(), os.getpid()
+            _stamp_worker(out)
         outs.append(out)
     return outs
 
 
-def plan_units(todo: list[dict[str, Any]], batch: int, slots: int) -> list[list[dict[str, Any]]]:
+def plan_units(todo: list[dict[str, Any]], batch: int, slots: int,
+               scenario: Callable[[dict[str, Any]], Scenario] = scenario_for) -> list[list[dict[str, Any]]]:
     """The units of work of a sweep: runs that can share a batch
     (:func:`swarm.engines.multirun.batch_key`, in-process engine only) in batches of at
     most ``batch`` (fewer, of equal size, so that ``slots`` units can be in flight: every
     worker has work; and fewer for big runs, whose batch's recording would pass
     :data:`swarm.engines.multirun.MAX_RECORDING_BYTES`), every other run alone; in the
-    order of ``todo`` (by first run)."""
+    order of ``todo`` (by first run). ``scenario``: how a run's scenario is resolved."""
     if batch <= 1:
         return [[spec] for spec in todo]
     from swarm.engines.multirun import batch_key, max_runs
@@ -219,7 +223,7 @@ def plan_units(todo: list[dict[str, Any]], batch: int, slots: int) -> list[list[
     bound: dict[int, int] = {}  # a group's most runs a batch (by id of its list): its recording's size
     units: list[list[dict[str, Any]]] = []
     for spec in todo:
-        s = scenario_for(spec) if spec["engine"] == str(Engine.INPROC) else None
+        s = scenario(spec) if spec["engine"] == str(Engine.INPROC) else None
         key = batch_key(s) if s is not None else None
         if key is None or s is None:
             units.append([spec])
@@ -298,7 +302,15 @@ def run_experiment(exp: Experiment, out: Path, jobs: int = 2, progress: bool = T
             print(f"{exp.name}: {len(specs) - len(todo)} of {len(specs)} runs already finished, "
                   f"{len(todo)} to run", file=sys.stderr)
         if pool is not None and slots is not None:
-            units = plan_units(todo, batch, slots())
+            resolved: dict[str, Scenario] = {}  # each run's scenario, read once for the plan and the workers
+
+            def scenario(spec: dict[str, Any]) -> Scenario:
+                s = resolved.get(spec["run_id"])
+                if s is None:
+                    s = resolved[spec["run_id"]] = scenario_for(spec)
+                return s
+
+            units = plan_units(todo, batch, slots(), scenario)
             if progress and batch > 1:
                 many = [u for u in units if len(u) > 1]
                 print(f"{exp.name}: {sum(len(u) for u in many)} runs in {len(many)} batches of up to "
@@ -307,7 +319,7 @@ def run_experiment(exp: Experiment, out: Path, jobs: int = 2, progress: bool = T
             bar = stack.enter_context(tqdm(total=len(specs), initial=len(specs) - len(todo), desc=exp.name,
                                            unit="run", disable=not progress, file=sys.stderr,
                                            dynamic_ncols=True))
-            _sweep(pool, slots, remote, units, rundir, bar, failures)
+            _sweep(pool, slots, remote, units, rundir, bar, failures, scenario)
     rows = []
     for spec in specs:
         p = rundir / f"{spec['run_id']}.json"
@@ -344,7 +356,8 @@ def _pool(cluster: ClusterSpec | None, jobs: int) -> Iterator[tuple[Executor, Ca
 
 
 def _sweep(pool: Executor, slots: Callable[[], int], remote: bool, units: list[list[dict[str, Any]]],
-           rundir: Path, bar: tqdm, failures: list[str]) -> None:  # type: ignore[type-arg]
+           rundir: Path, bar: tqdm, failures: list[str],  # type: ignore[type-arg]
+           scenario: Callable[[dict[str, Any]], Scenario] = scenario_for) -> None:
     """Keep ``slots()`` units (a run, or a batch of runs) in flight; store each finished run
     atomically as its unit completes (on Ctrl-C the outstanding ones are cancelled: every
     finished run is kept)."""
@@ -353,9 +366,9 @@ def _sweep(pool: Executor, slots: Callable[[], int], remote: bool, units: list[l
 
     def submit(unit: list[dict[str, Any]]) -> None:
         if len(unit) > 1:
-            fut = pool.submit(execute_batch, unit, [scenario_for(spec) for spec in unit], remote)
+            fut = pool.submit(execute_batch, unit, [scenario(spec) for spec in unit], remote)
         elif remote:
-            fut = pool.submit(execute, unit[0], scenario_for(unit[0]))
+            fut = pool.submit(execute, unit[0], scenario(unit[0]))
         else:
             fut = pool.submit(execute, unit[0])
         pending[fut] = unit
