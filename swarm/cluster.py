@@ -108,7 +108,10 @@ def executor(spec: ClusterSpec) -> Iterator[tuple[Executor, Callable[[], int]]]:
         if spec.address is None:
             cluster = distributed.LocalCluster(
                 n_workers=spec.local_workers, threads_per_worker=1, processes=True,
-                host="127.0.0.1", dashboard_address=None, silence_logs=logging.CRITICAL,
+                # dashboard_address=None does not turn the dashboard off (distributed
+                # 2026.11): it still tries 8787 and warns on stderr when that port is taken
+                # (another sweep, a user's cluster); a free loopback port never collides
+                host="127.0.0.1", dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL,
                 preload=["swarm.cluster"])
             client = distributed.Client(cluster, timeout=spec.timeout_s)
         else:
