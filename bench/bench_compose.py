@@ -7,6 +7,10 @@ UAVs), RSS per process and per UAV, the world's CPU, the verdict.
 
     PYTHONPATH=. python bench/bench_compose.py [--cases 21:1,21:7,21:21,51:17,51:51,101:25,101:25:b]
 
+A case ``N:K:w`` (or ``N:K:b:w``) runs its processes with ``SWARM_RX_WAKE=1``: every sample
+waking the event loop on arrival, the receive path before realtime inputs were read once
+a period (docs/PROTOCOL.md, "When a sample is read"). The router's CPU is over its life.
+
 Prints a markdown table and writes bench/results/compose.json.
 """
 
@@ -23,6 +27,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import psutil
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -31,16 +37,39 @@ from bench.bench_runtime import env  # noqa: E402
 RESULTS = ROOT / "bench" / "results" / "compose.json"
 
 
-def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav") -> dict[str, Any]:
-    out = tmp / f"run-{n}-{k}-{wire}"
+def router_cpu(p: subprocess.Popen[str], timeout_s: float) -> tuple[float | None, str]:
+    """Wait for the launcher ``p``; its router's CPU over the router's life, % of a core
+    (sampled every 0.25 s: the last sample before it exits), and the launcher's stderr."""
+    seen: tuple[float, float] | None = None
+    deadline = time.monotonic() + timeout_s
+    while p.poll() is None and time.monotonic() < deadline:
+        try:
+            for c in psutil.Process(p.pid).children():
+                if "router" in c.cmdline():
+                    t = c.cpu_times()
+                    seen = (t.user + t.system, time.time() - c.create_time())
+        except psutil.Error:
+            pass
+        time.sleep(0.25)
+    if p.poll() is None:
+        p.kill()
+    _, err = p.communicate()
+    return (round(100 * seen[0] / max(seen[1], 1e-9), 1) if seen else None), err
+
+
+def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav", rx: str = "polled") -> dict[str, Any]:
+    out = tmp / f"run-{n}-{k}-{wire}-{rx}"
     cmd = [sys.executable, "-m", "swarm", "run", "v-straight", "--engine", "realtime", "--out", str(out),
            "--no-figures", "--no-record", "--quiet", "--timeout-s", "180", "--agents-per-process", str(k),
            "--set", f'formation="v:{(n - 1) // 2}"', "--set", f"duration_s={seconds:g}", "--wire", wire]
+    e = env()
+    e["SWARM_RX_WAKE"] = "1" if rx == "wake" else "0"
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, env=env(), capture_output=True, text=True, timeout=seconds + 300)
+    p = subprocess.Popen(cmd, env=e, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    router, err = router_cpu(p, seconds + 300)
     wall = time.perf_counter() - t0
     if not (out / "metrics.json").exists():
-        return {"n": n, "k": k, "wire": wire, "ok": False, "error": p.stderr[-500:]}
+        return {"n": n, "k": k, "wire": wire, "rx": rx, "ok": False, "error": err[-500:]}
     m = json.loads((out / "metrics.json").read_text())
     rt, ag = m["runtime"], m["runtime"]["agents"]
     steps = sum(a["steps"] for a in ag.values())
@@ -51,7 +80,8 @@ def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav") -> dic
     uavs_per_proc = [min(k, n - j) for j in range(0, n, k)]
     met = 1.0 - miss / max(1, steps + miss)
     lat = rt.get("leader_state_latency_us") or {}
-    return {"n": n, "k": k, "wire": wire, "processes": len(uavs_per_proc), "reported": len(ag),
+    return {"n": n, "k": k, "wire": wire, "rx": rx, "processes": len(uavs_per_proc), "reported": len(ag),
+            "router_cpu_pct": router,
             "late_ticks": rt.get("late_ticks"), "latency_us": lat,
             "deadlines_met": round(met, 5), "ok": met >= 0.99 and len(ag) == n,
             "cpu_per_uav_pct": round(statistics.mean(per_proc) / k, 2) if per_proc else None,
@@ -64,7 +94,8 @@ def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav") -> dic
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--cases", default="21:1,21:7,21:21,51:17,51:51,101:25,101:25:b",
-                    help="comma-separated N:K or N:K:b (N UAVs, K per agent process, b: batched wire)")
+                    help="comma-separated N:K[:b][:w] (N UAVs, K per agent process, b: batched wire, "
+                         "w: every sample waking the loop, as before)")
     ap.add_argument("--seconds", type=float, default=15.0)
     args = ap.parse_args()
     rows = []
@@ -72,25 +103,27 @@ def main() -> int:
         for case in args.cases.split(","):
             parts = case.split(":")
             n, k = int(parts[0]), int(parts[1])
-            wire = "batched" if parts[2:] == ["b"] else "per-uav"
-            print(f"N={n} K={k} {wire} ...", flush=True)
-            rows.append(one(Path(d), n, k, args.seconds, wire))
+            wire = "batched" if "b" in parts[2:] else "per-uav"
+            rx = "wake" if "w" in parts[2:] else "polled"
+            print(f"N={n} K={k} {wire} {rx} ...", flush=True)
+            rows.append(one(Path(d), n, k, args.seconds, wire, rx))
             print(rows[-1], flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "cpus": os.cpu_count(),
                                    "rows": rows}, indent=2) + "\n")
     print()
-    print("| UAVs | UAVs per process | wire | processes | deadlines met | agent CPU per UAV | "
-          "RSS per process / per UAV | world CPU | world late ticks | leader state p50 / p99 | verdict |")
-    print("| ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    print("| UAVs | UAVs per process | wire | receive | processes | deadlines met | agent CPU per UAV | "
+          "RSS per process / per UAV | world CPU | router CPU | world late ticks | leader state p50 / p99 | verdict |")
+    print("| ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for r in rows:
         if "deadlines_met" not in r:
-            print(f"| {r['n']} | {r['k']} | {r['wire']} | - | run failed | | | | | | |")
+            print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['rx']} | - | run failed | | | | | | | |")
             continue
-        print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['processes']} | {100 * r['deadlines_met']:.2f} % | "
+        rc = "-" if r["router_cpu_pct"] is None else f"{r['router_cpu_pct']:.0f} %"
+        print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['rx']} | {r['processes']} | {100 * r['deadlines_met']:.2f} % | "
               f"{r['cpu_per_uav_pct']:.2f} % of a core | "
               f"{r['rss_per_process_mb']:.0f} / {r['rss_per_uav_mb']:.1f} MiB | "
-              f"{r['world_cpu_pct']:.0f} % | {r['late_ticks']} | "
+              f"{r['world_cpu_pct']:.0f} % | {rc} | {r['late_ticks']} | "
               f"{r['latency_us'].get('p50', 0) / 1e3:.1f} / {r['latency_us'].get('p99', 0) / 1e3:.1f} ms | "
               f"{r['verdict']} |")
     print(f"\nwritten: {RESULTS.relative_to(ROOT)}")

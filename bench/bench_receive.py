@@ -6,6 +6,10 @@ timer (as a realtime agent has) receives them
 
 - ``callback``: a zenoh callback per sample handing it to the event loop
   (``call_soon_threadsafe``), as the agent's inbox does today;
+- ``inbox``: the project's :class:`~swarm.wire.transport.Inbox`, each sample waking the
+  loop (coalesced: one wake-up runs every sample waiting), as a lockstep agent's inputs;
+- ``inbox-poll``: the Inbox with ``wake=False``, polled at each timer tick, as a realtime
+  agent's inputs (the sample still runs a Python callback in zenoh's thread);
 - ``ring``: a zenoh ``RingChannel`` per key, drained with ``try_recv`` at each timer tick
   (no Python runs in zenoh's thread, no wake-up per sample);
 - ``none``: no subscription (the timer alone: the floor).
@@ -60,6 +64,13 @@ async def main():
         def cb(sample):
             loop.call_soon_threadsafe(handle, sample.payload.to_bytes())
         subs = [s.declare_subscriber(f"rx/k{i}", cb) for i in range(nkeys)]
+    elif mode in ("inbox", "inbox-poll"):  # the project's Inbox: woken per sample, or polled
+        from swarm.wire.transport import Inbox
+        inbox = Inbox(loop)
+        def handle(key, b):
+            got[0] += 1
+        cb = inbox.sample_callback(handle, wake=mode == "inbox")
+        subs = [s.declare_subscriber(f"rx/k{i}", cb) for i in range(nkeys)]
     elif mode == "ring":
         subs = [s.declare_subscriber(f"rx/k{i}", zenoh.handlers.RingChannel(4)) for i in range(nkeys)]
     t0 = loop.time(); j = 0
@@ -67,6 +78,8 @@ async def main():
     while loop.time() - t0 < secs:
         j += 1
         await asyncio.sleep(max(0.0, t0 + j * 0.02 - loop.time()))
+        if mode == "inbox-poll":
+            inbox.poll()
         if mode == "ring":
             for sub in subs:
                 while (smp := sub.try_recv()) is not None:
@@ -85,6 +98,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--keys", default="4,20")
     ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--modes", default="none,callback,inbox,inbox-poll,ring")
     args = ap.parse_args()
     with socket.socket() as so:
         so.bind(("127.0.0.1", 0))
@@ -96,7 +110,7 @@ def main() -> None:
         time.sleep(3.0)  # the router up (a bench, not a test: no readiness probe needed)
         print("| receive | keys | samples/s | subscriber CPU, % of a core |")
         print("| --- | ---: | ---: | ---: |")
-        for mode in ("none", "callback", "ring"):
+        for mode in args.modes.split(","):
             for k in (int(x) for x in args.keys.split(",")):
                 pub = subprocess.Popen([sys.executable, "-c", PUB, str(ROOT), ep, str(k), str(args.seconds + 2)])
                 time.sleep(0.5)

@@ -30,6 +30,9 @@ from swarm.wire.transport import DEFAULT_LEASE_MS, Keys, Mesh, get_replies
 log = logging.getLogger(__name__)
 
 REPORT_LINGER_S = 10.0  # after its report, an agent waits at most this long for the world to leave
+# control steps between two readings of the process's CPU clock for the report (one reading
+# costs up to ~170 us beside zenoh's running threads: 0.8 % of a core at 50 Hz, each step)
+CPU_MARK_EVERY = 50
 
 
 # ------------------------------------------------------------------ the asyncio shell
@@ -79,6 +82,7 @@ class AgentShell:
         self.deadline_misses = 0
         self._first_step: tuple[float, float] | None = None  # (perf_counter, process CPU)
         self._last_step: tuple[float, float] | None = None
+        self._marks = 0
 
     @property
     def live(self) -> bool:
@@ -192,11 +196,13 @@ class AgentShell:
             if msg.wall_ns:
                 node.record_latency((loop_ns - msg.wall_ns) * 1e-3,
                                     (rx_ns - msg.wall_ns) * 1e-3 if rx_ns else None)
-            now = msg.t_s if node.lockstep else self._sim_now()
+            # realtime: the agent's simulated time when it arrived (the fault layer's
+            # delays count from there), not when the control period read it
+            now = msg.t_s if node.lockstep else self._sim_now(self._arrived(rx_ns))
             node.on_leader_state(msg, payload, now=now)
         elif kind == "pose":
             if node.on_pose(msg):
-                self._pose_rx = self.loop.time()
+                self._pose_rx = self._arrived(rx_ns)
         elif kind == "obstacles":
             node.on_obstacles(msg)
         elif kind == "neighbors":
@@ -238,7 +244,7 @@ class AgentShell:
             return
         assert self.mesh is not None
         self.mesh.subscribe_timed(self.keys.state(lid), self._on_state, rank=self._state_rank(node, lid),
-                                  every=node.lockstep)
+                                  every=node.lockstep, wake=node.lockstep)
         log.debug("listening to uav %d", lid)
 
     def _on_local_state(self, state: StateMsg, payload: bytes) -> None:
@@ -252,15 +258,30 @@ class AgentShell:
         peek, rank = codec.peek_seq, node.rank_state
         return lambda payload: rank(lid, peek(payload))
 
-    def _sim_now(self) -> float:
+    def _arrived(self, rx_ns: int) -> float:
+        """The loop time at which a sample that reached the process at wall clock ``rx_ns``
+        arrived (now, if not known): a realtime agent reads its inputs once a period."""
+        now = self.loop.time()
+        if not rx_ns:
+            return now
+        return now - max(0.0, (time.time_ns() - rx_ns) * 1e-9)
+
+    def _sim_now(self, at: float | None = None) -> float:
+        """The world's simulated time at loop time ``at`` (now): the newest pose's time
+        plus the loop time since it arrived."""
         node = self.node
         if node is None or node.pose is None:
             return 0.0
-        return node.pose.t_s + (self.loop.time() - self._pose_rx)
+        return node.pose.t_s + ((self.loop.time() if at is None else at) - self._pose_rx)
 
     # ---- publishing
     def _mark_step(self, mark: tuple[float, float] | None = None) -> None:
+        """The flight window of the report: its first step and (every
+        :data:`CPU_MARK_EVERY` steps) the newest, with the process's CPU clock."""
         if mark is None:
+            self._marks += 1
+            if self._first_step is not None and self._marks % CPU_MARK_EVERY:
+                return
             mark = (time.perf_counter(), time.process_time())
         if self._first_step is None:
             self._first_step = mark
@@ -328,6 +349,12 @@ class AgentShell:
         if node is None:
             return
         c0 = time.perf_counter()
+        assert self.mesh is not None
+        self.mesh.poll()  # the inputs that came since the last period (they do not wake it)
+        if self.group is not None and self.group.gid is not None:
+            self.group.mesh.poll()  # the batched wire's poses
+        if self.node is None or self.finished.is_set():
+            return
         out = node.step_realtime(self._sim_now())
         if out is None:
             return
@@ -384,14 +411,19 @@ class AgentShell:
             self.node = node
             if self.composer is not None:  # the last agent of the process makes the group
                 self.composer.join(node)
-            # lockstep: every message, in order; realtime: the newest per key
-            every = node.lockstep
+            # lockstep: every message, in order, each waking the agent (it steps on the last
+            # of a tick); realtime: the newest per key, read at each control period (the
+            # world's keys from zenoh's rings; the leaders' states: _listen)
+            inputs = [keys.obstacles(opts.uav), keys.tick]
             if not batched:
-                mesh.subscribe(keys.pose(opts.uav), self._on_data, every=every)
-            mesh.subscribe(keys.obstacles(opts.uav), self._on_data, every=every)
-            if node.safety and not batched:  # the other UAVs it senses: the safety filter's input
-                mesh.subscribe(keys.neighbors(opts.uav), self._on_data, every=every)
-            mesh.subscribe(keys.tick, self._on_data, every=every)
+                inputs.append(keys.pose(opts.uav))
+                if node.safety:  # the other UAVs it senses: the safety filter's input
+                    inputs.append(keys.neighbors(opts.uav))
+            for key in inputs:
+                if node.lockstep:
+                    mesh.subscribe(key, self._on_data, every=True)
+                else:
+                    mesh.subscribe_polled(key, self._on_data, timed=True)
             for lid in node.listen:  # its leaders, and those re-parenting can give it
                 self._listen(node, lid)
             if node.s.faults is not None:  # the fault layer: its counters, on request
@@ -506,7 +538,10 @@ class GroupWire:
         self.period_s = 1.0 / node.s.control.rate_hz
         keys = self.mesh.keys
         self._pub = self.mesh.publisher(keys.group(self.gid, "cmds"), reliable=lockstep)
-        self.mesh.subscribe(keys.group(self.gid, "poses"), self.on_data, every=lockstep)
+        if lockstep:
+            self.mesh.subscribe_timed(keys.group(self.gid, "poses"), self.on_data, every=True)
+        else:  # read at each member's control period
+            self.mesh.subscribe_polled(keys.group(self.gid, "poses"), self.on_data, timed=True)
         log.info("batched wire: group %s", self.gid)
 
     def _first(self) -> AgentShell:
@@ -591,6 +626,7 @@ class Composer:
         self.shells = shells
         self.core: GroupCore | None = None
         self._ready: set[int] = set()
+        self._steps = 0
 
     def join(self, node: AgentNode) -> None:
         """An agent has its node; the last of them forms the group (lockstep)."""
@@ -616,11 +652,15 @@ class Composer:
         for nd, out in zip(core.nodes, outs, strict=True):
             self.shells[nd.uav]._publish(out)
         dt = time.perf_counter() - t0
-        mark = (time.perf_counter(), time.process_time())  # one clock reading for the group
+        self._steps += 1
+        mark = None  # one clock reading for the group, every CPU_MARK_EVERY steps
+        if self._steps == 1 or self._steps % CPU_MARK_EVERY == 0:
+            mark = (time.perf_counter(), time.process_time())
         for nd in core.nodes:
             sh = self.shells[nd.uav]
             sh._step_s.append(dt)
-            sh._mark_step(mark)
+            if mark is not None:
+                sh._mark_step(mark)
 
 
 def _rss_mb() -> float:

@@ -187,6 +187,7 @@ class WorldShell:
         w0: float | None = None
         while True:
             self._wake = loop.create_future()
+            self.mesh.inbox.poll()  # realtime: the commands and states that came since the last tick
             for a in node.poll(loop.time()):
                 self._perform(a)
             if w0 is None and node.ticking:
@@ -230,8 +231,12 @@ async def _run(s: Scenario, opts: WorldOptions) -> RunResult:
                               "choose another run id")
         shell = WorldShell(s, opts, mesh)
         mesh.inbox.on_error = shell.on_error
-        # lockstep: every message, in order (nothing may be lost); realtime: the newest per key
-        mesh.subscribe(keys.all, shell.on_data, remote_only=True, every=opts.engine is Engine.LOCKSTEP)
+        # lockstep: every message, in order (nothing may be lost), each waking the world;
+        # realtime: the newest per key, the commands and states read at each tick (they do
+        # not wake it: one wake-up a tick, not one per UAV)
+        lockstep = opts.engine is Engine.LOCKSTEP
+        mesh.subscribe(keys.all, shell.on_data, remote_only=True, every=lockstep,
+                       wake=True if lockstep else _wakes_world)
         mesh.watch_liveliness(f"{keys.prefix}/alive/uav/*", shell.on_alive)
         mesh.watch_liveliness(keys.alive_world_ids, shell.on_world_id)
         mesh.queryable(keys.config, shell.on_query)
@@ -240,6 +245,12 @@ async def _run(s: Scenario, opts: WorldOptions) -> RunResult:
         return await shell.run()
     finally:
         mesh.close()
+
+
+def _wakes_world(key: str) -> bool:
+    """Realtime: a sample that wakes the world at once (a report, a stray tick, ...); the
+    agents' commands and states wait for its next tick."""
+    return not key.endswith(("/cmd", "/state", "/cmds"))
 
 
 def write_result(r: RunResult, opts: WorldOptions) -> Path | None:

@@ -33,10 +33,15 @@ from swarm.wire.keys import Key, check_router_tls, diagnose_refusal, size_filter
 log = logging.getLogger(__name__)
 
 EXPRESS = os.environ.get("SWARM_ZENOH_EXPRESS", "0") == "1"  # for measurements
+# for measurements: every sample wakes the event loop, also on subscriptions that would
+# wait for the next poll (a realtime agent's control period, the world's tick): the
+# receive path before they did (bench/bench_agent_floor.py --compare)
+WAKE_ALWAYS = os.environ.get("SWARM_RX_WAKE", "0") == "1"
 FAILOVER_OPEN_TIMEOUT_MS = 1000  # several routers: the time a client gives one to answer
 DEFAULT_LEASE_MS = 1000  # agents: a frozen process is noticed after about 0.75 s
 MAX_WAITING_KEYS = 4096  # keys with a sample waiting for the event loop, at most
 MAX_WAITING_EVENTS = 4096  # liveliness changes and queries waiting, at most
+POLL_RING = 8  # samples a polled key holds between two polls (zenoh's ring drops the oldest beyond)
 MAX_MESSAGE_BYTES = 1 << 20  # zenoh reassembles no larger message (1 MiB; the largest kind is 512 KiB)
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls|unixsock-stream)/.+$")
@@ -259,6 +264,7 @@ class Keys:
 
 # ------------------------------------------------------------------ bridge
 SampleCallback = Callable[[zenoh.Sample], None]
+Ring = tuple[Any, str, Callable[..., None], bool]  # (subscriber, its exact key, handler, timed)
 
 
 class Inbox:
@@ -281,7 +287,21 @@ class Inbox:
       (:attr:`overflow`).
 
     Handlers run in arrival order of the keys. A handler that raises stops nothing but
-    itself: ``on_error(exc)`` decides (the default logs)."""
+    itself: ``on_error(exc)`` decides (the default logs).
+
+    Read once a period instead of on arrival (a realtime agent's inputs, the world's
+    commands in realtime), two cheaper ways (bench/bench_receive.py: a sample that wakes
+    the loop costs about 17 us of CPU, one queued without waking it 12 us, one left in a
+    ring 2 us):
+
+    - ``wake=False``: the callback checks and queues the sample as above but does not wake
+      the loop; it waits for the next wake-up or :meth:`poll`, whichever is first (a
+      leader's states: their rank is checked on arrival, so that a flood of replayed old
+      states cannot push the newest out);
+    - :meth:`Mesh.subscribe_polled`: the samples stay in a zenoh ring of :data:`POLL_RING` on one exact key
+      (no Python runs in zenoh's thread); :meth:`poll` takes the newest, drops and counts
+      an oversize one, and counts the others it finds as superseded (a ring's own
+      overwrites, more than :data:`POLL_RING` samples between two polls, are not seen)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, *, max_keys: int = MAX_WAITING_KEYS,
                  max_fifo: int = MAX_WAITING_EVENTS,
@@ -309,7 +329,8 @@ class Inbox:
             except RuntimeError:  # loop closed at shutdown
                 self.closed = True
 
-    def _push_latest(self, slot: tuple[int, str], item: tuple[Any, ...], rank: int | None = None) -> None:
+    def _push_latest(self, slot: tuple[int, str], item: tuple[Any, ...], rank: int | None = None,
+                     wake: bool = True) -> None:
         with self._lock:
             if slot in self._latest:
                 self.superseded[key_kind(slot[1])] += 1
@@ -325,7 +346,8 @@ class Inbox:
                 if rank is not None:
                     self._ranks[slot] = rank
             self._latest[slot] = item
-            self._arm()
+            if wake:
+                self._arm()
 
     def _push(self, item: tuple[Any, ...]) -> None:
         with self._lock:
@@ -351,13 +373,47 @@ class Inbox:
                     items.append(slot)
             self._armed = False
         for fn, *args in items:
-            try:
-                fn(*args)
-            except Exception as e:  # noqa: BLE001 - the handler's bug is reported, not the loop's
-                if self.on_error is not None:
-                    self.on_error(e)
-                else:
-                    log.exception("handler of %s failed", args[0])
+            self._call(fn, args)
+
+    def _call(self, fn: Callable[..., None], args: Sequence[Any]) -> None:
+        try:
+            fn(*args)
+        except Exception as e:  # noqa: BLE001 - the handler's bug is reported, not the loop's
+            if self.on_error is not None:
+                self.on_error(e)
+            else:
+                log.exception("handler of %s failed", args[0])
+
+    def poll(self, rings: Sequence[Ring] = ()) -> None:
+        """Run, on the event loop's thread, the handlers of what waits now: the newest sample
+        of each of ``rings`` (:meth:`Mesh.subscribe_polled`), then the samples queued by
+        ``wake=False`` callbacks (and anything else waiting)."""
+        kind_of = key_kind
+        for sub, key, handler, timed in rings:
+            newest, n, big = None, 0, 0
+            while (smp := sub.try_recv()) is not None:
+                if len(smp.payload) > max_bytes(key):
+                    big += 1
+                    continue
+                newest = smp
+                n += 1
+            if big or n > 1:
+                with self._lock:
+                    if big:
+                        self.oversize[kind_of(key)] += big
+                    if n > 1:
+                        self.superseded[kind_of(key)] += n - 1
+            if newest is None:
+                continue
+            raw = newest.payload.to_bytes()
+            if timed:
+                ts = newest.timestamp
+                ns = int(ts.get_time().timestamp() * 1e9) if ts is not None else time.time_ns()
+                self._call(handler, (key, raw, ns))
+            else:
+                self._call(handler, (key, raw))
+        if self._order:
+            self._drain()
 
     def counts(self) -> dict[str, Any]:
         """What the bounds dropped so far (``superseded`` and ``oversize`` by kind)."""
@@ -367,12 +423,21 @@ class Inbox:
 
     def sample_callback(self, handler: Callable[[str, bytes], None], *, timed: bool = False,
                         rank: Callable[[bytes], int | None] | None = None,
-                        every: bool = False) -> SampleCallback:
+                        every: bool = False, wake: bool | Callable[[str], bool] = True) -> SampleCallback:
         """A zenoh subscriber callback feeding ``handler(key, payload bytes)`` (with
         ``timed``: ``handler(key, payload, rx_ns)``, the wall clock at which the sample
         reached this process), newest-wins per key (or highest ``rank``, see the class),
         oversized samples dropped unread. ``every``: no sample replaces another (a lockstep
-        follower needs each leader state); they wait in the bounded FIFO instead."""
+        follower needs each leader state); they wait in the bounded FIFO instead.
+        ``wake=False`` (or ``wake(key)`` False): the sample waits for the next wake-up or
+        :meth:`poll` (newest-wins keys only)."""
+        if every and wake is not True:
+            raise ValueError("every sample in order needs the loop woken for each")
+        wakes: Callable[[str], bool] | None = None
+        if WAKE_ALWAYS or wake is True:
+            wake = True
+        elif callable(wake):
+            wakes = wake
         fifo = self._push
         push, hid, oversize, refused, lock = self._push_latest, id(handler), self.oversize, self.refused, self._lock
         now = time.time_ns
@@ -394,10 +459,12 @@ class Inbox:
                     return
             if every:
                 fifo((handler, key, raw, now()) if timed else (handler, key, raw))
-            elif timed:
-                push((hid, key), (handler, key, raw, now()), r)
+                return
+            w = wake if wakes is None else wakes(key)
+            if timed:
+                push((hid, key), (handler, key, raw, now()), r, w)
             else:
-                push((hid, key), (handler, key, raw), r)
+                push((hid, key), (handler, key, raw), r, w)
 
         return cb
 
@@ -445,6 +512,7 @@ class Mesh:
         self.keys = keys
         self.inbox = Inbox(loop)
         self._entities: list[Any] = []
+        self._rings: list[Ring] = []
 
     @classmethod
     def open(cls, keys: Keys, loop: asyncio.AbstractEventLoop, *, connect: Sequence[str],
@@ -468,23 +536,43 @@ class Mesh:
         return pub
 
     def subscribe(self, key: str, handler: Callable[[str, bytes], None], *,
-                  remote_only: bool = False, every: bool = False) -> zenoh.Subscriber:
+                  remote_only: bool = False, every: bool = False,
+                  wake: bool | Callable[[str], bool] = True) -> zenoh.Subscriber:
         """``every``: each sample reaches ``handler`` (bounded FIFO; lockstep), else the
-        newest per key (see :class:`Inbox`)."""
+        newest per key (see :class:`Inbox`); ``wake=False``: at the next :meth:`Inbox.poll`."""
         kw = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
-        sub = self.session.declare_subscriber(key, self.inbox.sample_callback(handler, every=every), **kw)
+        cb = self.inbox.sample_callback(handler, every=every, wake=wake)
+        sub = self.session.declare_subscriber(key, cb, **kw)
         self._entities.append(sub)
         return sub
 
     def subscribe_timed(self, key: str, handler: Callable[[str, bytes, int], None], *,
                         rank: Callable[[bytes], int | None] | None = None,
-                        every: bool = False) -> zenoh.Subscriber:
-        """:meth:`subscribe` with the arrival wall clock (ns) as a third argument (``rank``
-        and ``every``: see :meth:`Inbox.sample_callback`)."""
-        cb = self.inbox.sample_callback(handler, timed=True, rank=rank, every=every)
+                        every: bool = False, wake: bool = True) -> zenoh.Subscriber:
+        """:meth:`subscribe` with the arrival wall clock (ns) as a third argument (``rank``,
+        ``every`` and ``wake``: see :meth:`Inbox.sample_callback`)."""
+        cb = self.inbox.sample_callback(handler, timed=True, rank=rank, every=every, wake=wake)
         sub = self.session.declare_subscriber(key, cb)
         self._entities.append(sub)
         return sub
+
+    def subscribe_polled(self, key: str, handler: Callable[..., None], *, timed: bool = False) -> zenoh.Subscriber:
+        """The newest sample on the exact ``key``, handed to ``handler`` at each
+        :meth:`Inbox.poll` only (a zenoh ring: no Python runs on arrival; see
+        :class:`Inbox`); ``timed``: with its router's timestamp, ns, as a third argument."""
+        if "*" in key or "$" in key:
+            raise ValueError(f"a polled ring needs one exact key, not {key!r}")
+        if WAKE_ALWAYS:  # measuring the old way: a callback waking the loop per sample
+            return self.subscribe_timed(key, handler) if timed else self.subscribe(key, handler)
+        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(POLL_RING))
+        self._rings.append((sub, key, handler, timed))
+        self._entities.append(sub)
+        return sub
+
+    def poll(self) -> None:
+        """What waits now: the newest sample of each of this mesh's (this scope's) polled
+        rings, then what the process's inbox holds (:meth:`Inbox.poll`)."""
+        self.inbox.poll(self._rings)
 
     def watch_liveliness(self, key: str, handler: Callable[[str, bool], None]) -> zenoh.Subscriber:
         """Liveliness subscriber with history: current tokens arrive as PUT first."""
@@ -509,6 +597,7 @@ class Mesh:
 
     def _undeclare(self) -> None:
         """Undeclare what was declared here, newest first."""
+        self._rings = []
         for e in reversed(self._entities):
             try:
                 e.undeclare()
@@ -535,6 +624,7 @@ class MeshScope(Mesh):
         self.keys = parent.keys
         self.inbox = parent.inbox
         self._entities = []
+        self._rings = []
 
     def close(self) -> None:
         self._undeclare()
