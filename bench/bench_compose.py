@@ -120,7 +120,8 @@ def main() -> int:
             print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['rx']} | - | run failed | | | | | | | |")
             continue
         rc = "-" if r["router_cpu_pct"] is None else f"{r['router_cpu_pct']:.0f} %"
-        print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['rx']} | {r['processes']} | {100 * r['deadlines_met']:.2f} % | "
+        print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['rx']} | {r['processes']} | "
+              f"{100 * r['deadlines_met']:.2f} % | "
               f"{r['cpu_per_uav_pct']:.2f} % of a core | "
               f"{r['rss_per_process_mb']:.0f} / {r['rss_per_uav_mb']:.1f} MiB | "
               f"{r['world_cpu_pct']:.0f} % | {rc} | {r['late_ticks']} | "
