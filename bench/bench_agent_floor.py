@@ -191,9 +191,9 @@ def one(tmp: Path, n: int, seconds: float, modes: list[str], rx: str) -> dict[st
             if q.poll() is None:
                 q.kill()
                 q.wait()
-    if launcher.returncode != 0:
+    if not (out / "metrics.json").exists():  # a failed run keeps its directory: only a crash lands here
         raise RuntimeError(f"swarm run failed ({launcher.returncode}):\n{err[-2000:]}")
-    m = json.loads((out / "metrics.json").read_text())
+    m = json.loads((out / "metrics.json").read_text())  # a failed run too: 2 cores saturated
     ag = m["runtime"]["agents"]
     steps = sum(a["steps"] for a in ag.values())
     miss = sum(a["deadline_misses"] for a in ag.values())

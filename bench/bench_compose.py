@@ -79,10 +79,11 @@ def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav", rx: st
     rss = [a["rss_mb"] for a in ag.values()]
     uavs_per_proc = [min(k, n - j) for j in range(0, n, k)]
     met = 1.0 - miss / max(1, steps + miss)
-    lat = rt.get("leader_state_latency_us") or {}
+    lat = rt.get("leader_state_latency_us") or {}  # to the follower's loop taking it (realtime: its period)
+    rx_lat = rt.get("leader_state_rx_latency_us") or {}  # to the follower's process
     return {"n": n, "k": k, "wire": wire, "rx": rx, "processes": len(uavs_per_proc), "reported": len(ag),
             "router_cpu_pct": router,
-            "late_ticks": rt.get("late_ticks"), "latency_us": lat,
+            "late_ticks": rt.get("late_ticks"), "latency_us": lat, "rx_latency_us": rx_lat,
             "deadlines_met": round(met, 5), "ok": met >= 0.99 and len(ag) == n,
             "cpu_per_uav_pct": round(statistics.mean(per_proc) / k, 2) if per_proc else None,
             "rss_per_process_mb": round(statistics.mean(rss), 1),
@@ -113,11 +114,12 @@ def main() -> int:
                                    "rows": rows}, indent=2) + "\n")
     print()
     print("| UAVs | UAVs per process | wire | receive | processes | deadlines met | agent CPU per UAV | "
-          "RSS per process / per UAV | world CPU | router CPU | world late ticks | leader state p50 / p99 | verdict |")
-    print("| ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+          "RSS per process / per UAV | world CPU | router CPU | world late ticks | "
+          "leader state to the process p50 / p99 | to the loop taking it p50 / p99 | verdict |")
+    print("| ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for r in rows:
         if "deadlines_met" not in r:
-            print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['rx']} | - | run failed | | | | | | | |")
+            print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['rx']} | - | run failed | | | | | | | | |")
             continue
         rc = "-" if r["router_cpu_pct"] is None else f"{r['router_cpu_pct']:.0f} %"
         print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['rx']} | {r['processes']} | "
@@ -125,6 +127,7 @@ def main() -> int:
               f"{r['cpu_per_uav_pct']:.2f} % of a core | "
               f"{r['rss_per_process_mb']:.0f} / {r['rss_per_uav_mb']:.1f} MiB | "
               f"{r['world_cpu_pct']:.0f} % | {rc} | {r['late_ticks']} | "
+              f"{r['rx_latency_us'].get('p50', 0) / 1e3:.1f} / {r['rx_latency_us'].get('p99', 0) / 1e3:.1f} ms | "
               f"{r['latency_us'].get('p50', 0) / 1e3:.1f} / {r['latency_us'].get('p99', 0) / 1e3:.1f} ms | "
               f"{r['verdict']} |")
     print(f"\nwritten: {RESULTS.relative_to(ROOT)}")

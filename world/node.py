@@ -693,7 +693,7 @@ class WorldNode:
             "resent_ticks": self.resends,
             "late_ticks": self.late_ticks,
             "max_behind_s": round(self.max_behind_s, 6),
-            "leader_state_latency_us": _pcts(np.asarray(lat)),  # publish -> the follower's event loop
+            "leader_state_latency_us": _pcts(np.asarray(lat)),  # publish -> the follower's loop takes it
             "leader_state_rx_latency_us": _pcts(np.asarray(rx)),  # publish -> the follower's process
             "agents": agents,
             **({"outage": self.outage_stats()} if self.outages or self.token_grace_s > 0.0 else {}),
