@@ -9,7 +9,9 @@ UAVs), RSS per process and per UAV, the world's CPU, the verdict.
 
 A case ``N:K:w`` (or ``N:K:b:w``) runs its processes with ``SWARM_RX_WAKE=1``: every sample
 waking the event loop on arrival, the receive path before realtime inputs were read once
-a period (docs/PROTOCOL.md, "When a sample is read"). The router's CPU is over its life.
+a period (docs/PROTOCOL.md, "When a sample is read"); ``:e`` with ``SWARM_GROUP_TIMER=0``:
+each composed agent on its own timer, stepping its own batch of one (before), instead of
+the process's agents as one batch on one timer. The router's CPU is over its life.
 
 Prints a markdown table and writes bench/results/compose.json.
 """
@@ -57,19 +59,22 @@ def router_cpu(p: subprocess.Popen[str], timeout_s: float) -> tuple[float | None
     return (round(100 * seen[0] / max(seen[1], 1e-9), 1) if seen else None), err
 
 
-def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav", rx: str = "polled") -> dict[str, Any]:
-    out = tmp / f"run-{n}-{k}-{wire}-{rx}"
+def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav", rx: str = "polled",
+        each: bool = False) -> dict[str, Any]:
+    out = tmp / f"run-{n}-{k}-{wire}-{rx}-{'each' if each else 'group'}"
     cmd = [sys.executable, "-m", "swarm", "run", "v-straight", "--engine", "realtime", "--out", str(out),
            "--no-figures", "--no-record", "--quiet", "--timeout-s", "180", "--agents-per-process", str(k),
            "--set", f'formation="v:{(n - 1) // 2}"', "--set", f"duration_s={seconds:g}", "--wire", wire]
     e = env()
     e["SWARM_RX_WAKE"] = "1" if rx == "wake" else "0"
+    e["SWARM_GROUP_TIMER"] = "0" if each else "1"
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, env=e, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     router, err = router_cpu(p, seconds + 300)
     wall = time.perf_counter() - t0
     if not (out / "metrics.json").exists():
-        return {"n": n, "k": k, "wire": wire, "rx": rx, "ok": False, "error": err[-500:]}
+        return {"n": n, "k": k, "wire": wire, "rx": rx, "timer": "each" if each or k == 1 else "group",
+                "ok": False, "error": err[-500:]}
     m = json.loads((out / "metrics.json").read_text())
     rt, ag = m["runtime"], m["runtime"]["agents"]
     steps = sum(a["steps"] for a in ag.values())
@@ -81,7 +86,8 @@ def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav", rx: st
     met = 1.0 - miss / max(1, steps + miss)
     lat = rt.get("leader_state_latency_us") or {}  # to the follower's loop taking it (realtime: its period)
     rx_lat = rt.get("leader_state_rx_latency_us") or {}  # to the follower's process
-    return {"n": n, "k": k, "wire": wire, "rx": rx, "processes": len(uavs_per_proc), "reported": len(ag),
+    return {"n": n, "k": k, "wire": wire, "rx": rx, "timer": "each" if each or k == 1 else "group",
+            "processes": len(uavs_per_proc), "reported": len(ag),
             "router_cpu_pct": router,
             "late_ticks": rt.get("late_ticks"), "latency_us": lat, "rx_latency_us": rx_lat,
             "deadlines_met": round(met, 5), "ok": met >= 0.99 and len(ag) == n,
@@ -95,8 +101,8 @@ def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav", rx: st
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--cases", default="21:1,21:7,21:21,51:17,51:51,101:25,101:25:b",
-                    help="comma-separated N:K[:b][:w] (N UAVs, K per agent process, b: batched wire, "
-                         "w: every sample waking the loop, as before)")
+                    help="comma-separated N:K[:b][:w][:e] (N UAVs, K per agent process, b: batched wire, "
+                         "w: every sample waking the loop, e: each agent its own timer; both as before)")
     ap.add_argument("--seconds", type=float, default=15.0)
     args = ap.parse_args()
     rows = []
@@ -106,23 +112,24 @@ def main() -> int:
             n, k = int(parts[0]), int(parts[1])
             wire = "batched" if "b" in parts[2:] else "per-uav"
             rx = "wake" if "w" in parts[2:] else "polled"
-            print(f"N={n} K={k} {wire} {rx} ...", flush=True)
-            rows.append(one(Path(d), n, k, args.seconds, wire, rx))
+            each = "e" in parts[2:]
+            print(f"N={n} K={k} {wire} {rx} {'each' if each else 'group'} ...", flush=True)
+            rows.append(one(Path(d), n, k, args.seconds, wire, rx, each))
             print(rows[-1], flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "cpus": os.cpu_count(),
                                    "rows": rows}, indent=2) + "\n")
     print()
-    print("| UAVs | UAVs per process | wire | receive | processes | deadlines met | agent CPU per UAV | "
+    print("| UAVs | UAVs per process | wire | receive | timer | processes | deadlines met | agent CPU per UAV | "
           "RSS per process / per UAV | world CPU | router CPU | world late ticks | "
           "leader state to the process p50 / p99 | to the loop taking it p50 / p99 | verdict |")
-    print("| ---: | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    print("| ---: | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for r in rows:
         if "deadlines_met" not in r:
-            print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['rx']} | - | run failed | | | | | | | | |")
+            print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['rx']} | {r['timer']} | - | run failed | | | | | | | | |")
             continue
         rc = "-" if r["router_cpu_pct"] is None else f"{r['router_cpu_pct']:.0f} %"
-        print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['rx']} | {r['processes']} | "
+        print(f"| {r['n']} | {r['k']} | {r['wire']} | {r['rx']} | {r['timer']} | {r['processes']} | "
               f"{100 * r['deadlines_met']:.2f} % | "
               f"{r['cpu_per_uav_pct']:.2f} % of a core | "
               f"{r['rss_per_process_mb']:.0f} / {r['rss_per_uav_mb']:.1f} MiB | "

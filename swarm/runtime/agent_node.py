@@ -98,6 +98,16 @@ class Outputs:
     state: StateMsg
 
 
+def batch_for(s: Scenario, f: Formation, indices: list[int], engine: Engine) -> AgentBatch:
+    """The batch of the agents of formation indices ``indices`` in a runtime ``engine``:
+    realtime, the controller integrates over its own period, and tracks leader-state ages
+    (for ``stale``) even without faults."""
+    realtime = engine is Engine.REALTIME
+    period = 1.0 / s.control.rate_hz
+    return AgentBatch.for_scenario(s, f, indices, track_staleness=realtime,
+                                   dt_s=period if realtime and abs(period - s.dt_s) > 1e-12 else None)
+
+
 class AgentNode:
     """One UAV's runtime state around ``make_batch(scenario, formation, [index])``."""
 
@@ -113,11 +123,7 @@ class AgentNode:
         self.index = f.index(uav)
         # realtime: the controller integrates over its own period, and tracks leader-state
         # ages (for ``stale``) even without faults
-        realtime = engine is Engine.REALTIME
-        period = 1.0 / s.control.rate_hz
-        self.batch = AgentBatch.for_scenario(
-            s, f, [self.index], track_staleness=realtime,
-            dt_s=period if realtime and abs(period - s.dt_s) > 1e-12 else None)
+        self.batch = batch_for(s, f, [self.index], engine)
         self.row = 0  # this UAV's row in its batch (a group's shared batch: :class:`GroupCore`)
         self.shared = False
         self.dt = s.dt_s
@@ -540,21 +546,22 @@ class AgentNode:
 
 
 class GroupCore:
-    """The lockstep agents of one composed process stepping as ONE batch (the in-process
-    engine's arithmetic, elementwise per member: each UAV gets the command it would get
-    in a batch of one). Each member keeps its own :class:`AgentNode`: its leaders' seam
-    and fault layer, its windows, its lockstep readiness, its outputs; the group feeds
-    every member's pose, obstacles and neighbours into the shared batch's rows and steps
-    it once, when every member is ready (realtime agents keep their own batches and
-    timers: :class:`swarm.runtime.agent_proc.Composer`)."""
+    """The agents of one composed process stepping as ONE batch (the in-process engine's
+    arithmetic, elementwise per member: each UAV gets the command it would get in a batch
+    of one). Each member keeps its own :class:`AgentNode`: its leaders' seam and fault
+    layer, its windows, its lockstep readiness, its outputs; the group feeds every
+    member's pose, obstacles and neighbours into the shared batch's rows and steps it
+    once: in lockstep when every member is ready, in realtime at each period of the
+    process's one timer (:class:`swarm.runtime.agent_proc.Composer`)."""
 
     def __init__(self, nodes: list[AgentNode]) -> None:
         nodes = sorted(nodes, key=lambda nd: nd.index)
         n0 = nodes[0]
-        if not all(nd.lockstep for nd in nodes):
-            raise SwarmError("a group's agents fly lockstep")
+        if len({nd.engine for nd in nodes}) != 1:
+            raise SwarmError("a group's agents fly one engine")
         self.nodes = nodes
-        self.batch = AgentBatch.for_scenario(n0.s, n0.f, [nd.index for nd in nodes])
+        self.lockstep = n0.lockstep
+        self.batch = batch_for(n0.s, n0.f, [nd.index for nd in nodes], n0.engine)
         for r, nd in enumerate(nodes):
             nd.batch, nd.row, nd.shared = self.batch, r, True
         self._flown: Links | None = None
@@ -623,6 +630,22 @@ class GroupCore:
         for nd in self.nodes:
             nd.next_seq += 1
         return outs
+
+
+    def step_realtime(self, now: float, *, wall_ns: int = 0) -> list[Outputs] | None:
+        """One control period of every member at the simulated time ``now`` on the newest
+        data each holds (:meth:`AgentNode.step_realtime`, as one batch); None until every
+        member has a pose."""
+        poses = [nd.pose for nd in self.nodes]
+        if any(p is None for p in poses):
+            return None
+        if math.isfinite(now):
+            for nd in self.nodes:
+                nd._clock_s = max(nd._clock_s, now)
+        self._fly()
+        for nd in self.nodes:
+            nd._feed(now)
+        return self._step(poses, now, wall_ns)  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------ config from the world

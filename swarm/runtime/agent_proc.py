@@ -33,6 +33,9 @@ REPORT_LINGER_S = 10.0  # after its report, an agent waits at most this long for
 # control steps between two readings of the process's CPU clock for the report (one reading
 # costs up to ~170 us beside zenoh's running threads: 0.8 % of a core at 50 Hz, each step)
 CPU_MARK_EVERY = 50
+# realtime composed agents step as one batch on the process's one timer (0: each agent on
+# its own timer, as before; for measurements: bench/bench_compose.py ``:e`` cases)
+GROUP_TIMER = os.environ.get("SWARM_GROUP_TIMER", "1") != "0"
 
 
 # ------------------------------------------------------------------ the asyncio shell
@@ -432,9 +435,10 @@ class AgentShell:
             mesh.token(keys.alive_uav(opts.uav))  # readiness: everything above is declared
             log.info("uav %d up (run %s, %s, leaders %s)", opts.uav, opts.run, node.engine,
                      list(node.leaders) or "-")
-            # lockstep: composed agents step as one batch (Composer); realtime: each
-            # keeps its own timer (see Composer)
-            rt = None if node.lockstep else loop.create_task(self._realtime_loop())
+            # composed agents step as one batch (Composer: in realtime on the process's
+            # timer); an agent of its own steps on its own timer in realtime
+            own_timer = not node.lockstep and not (self.composer is not None and self.composer.realtime_group)
+            rt = loop.create_task(self._realtime_loop()) if own_timer else None
             watch = loop.create_task(self._watch_parent())
             await self.finished.wait()
             for t in (rt, watch):
@@ -610,29 +614,110 @@ class GroupWire:
 
 
 class Composer:
-    """Several lockstep agents of one process stepping as one batch (:class:`GroupCore`):
-    formed when the last of them has its node (before its token: no tick comes before),
-    it steps every member at once when the last one is ready for the tick. Each agent
-    still publishes its own state and command (or its entries of the batched wire) and
-    keeps its own report; a member's step time is the group's.
+    """Several agents of one process stepping as one batch (:class:`GroupCore`), formed
+    when the last of them has its node (before its token: no tick comes before). Lockstep:
+    it steps every member at once when the last one is ready for the tick. Realtime: one
+    timer for the process (:meth:`realtime_step`) reads every member's inputs and steps
+    them at each control period; a period it finishes late is a missed deadline of every
+    member. Each agent still publishes its own state and command (or its entries of the
+    batched wire) and keeps its own report; a member's step time is the group's.
 
-    Realtime agents keep their own timers: one timer stepping a process's agents was
-    measured worse, back to back and as one batch alike (51 UAVs in 3 processes, A/B in
-    one session: 61 to 66 % of deadlines met against 82 to 96 %, and more CPU per UAV):
-    the group's step and its K publications hold the loop for a whole slice of the
-    period, and one late group step is a missed deadline for all K."""
+    (With every input waking the event loop, one timer for all was measured worse than
+    one per agent: 51 UAVs in 3 processes, 61 to 66 % of deadlines met against 82 to 96 %.
+    With the inputs read once a period it is better: bench/README.md. ``SWARM_GROUP_TIMER=0``
+    gives each realtime agent its own timer again, for measurements.)"""
 
     def __init__(self, shells: dict[int, AgentShell]) -> None:
         self.shells = shells
         self.core: GroupCore | None = None
         self._ready: set[int] = set()
         self._steps = 0
+        self.task: asyncio.Task[None] | None = None
+
+    @property
+    def realtime_group(self) -> bool:
+        """Realtime agents of this process step on the process's one timer."""
+        return len(self.shells) > 1 and GROUP_TIMER
 
     def join(self, node: AgentNode) -> None:
-        """An agent has its node; the last of them forms the group (lockstep)."""
-        if node.lockstep and len(self.shells) > 1 and all(sh.node is not None for sh in self.shells.values()):
-            self.core = GroupCore([sh.node for sh in self.shells.values() if sh.node is not None])
-            log.info("%d agents step as one batch", len(self.shells))
+        """An agent has its node; the last of them forms the group (and, realtime, starts
+        its timer)."""
+        if len(self.shells) < 2 or not all(sh.node is not None for sh in self.shells.values()):
+            return
+        if not node.lockstep and not self.realtime_group:
+            return
+        self.core = GroupCore([sh.node for sh in self.shells.values() if sh.node is not None])
+        log.info("%d agents step as one batch", len(self.shells))
+        if not node.lockstep:
+            first = next(iter(self.shells.values()))
+            self.task = first.loop.create_task(self._realtime_loop(1.0 / node.s.control.rate_hz))
+            self.task.add_done_callback(self._ended)
+
+    def _ended(self, task: asyncio.Task[None]) -> None:
+        """The group's timer raised: every member's control logic is broken (exit 1)."""
+        if not task.cancelled() and task.exception() is not None:
+            for sh in self.shells.values():
+                sh._on_handler_error(task.exception())  # type: ignore[arg-type]
+
+    async def _realtime_loop(self, period: float) -> None:
+        """The process's control timer (:meth:`AgentShell._realtime_loop`, for the group)."""
+        shells = list(self.shells.values())
+        loop = shells[0].loop
+        t0 = loop.time()
+        j = 0
+        while not all(sh.finished.is_set() for sh in shells):
+            j += 1
+            due = t0 + j * period
+            await asyncio.sleep(max(0.0, due - loop.time()))  # yields also when behind
+            woke = loop.time()
+            if woke >= due + period:  # overslept whole periods: each one missed its deadline
+                skipped = int((woke - due) / period)
+                for sh in shells:
+                    if sh.live:
+                        sh.deadline_misses += skipped
+                j += skipped
+                due = t0 + j * period
+            self.realtime_step(due, period)
+
+    def realtime_step(self, due: float, period: float) -> None:
+        """One control period of the group due at loop time ``due``: every member's inputs,
+        one step, each live member's outputs; a deadline missed by each if it ends late."""
+        core = self.core
+        assert core is not None
+        c0 = time.perf_counter()
+        shells = list(self.shells.values())
+        for sh in shells:
+            if sh.mesh is not None:
+                sh.mesh.poll()
+        wire = shells[0].group
+        if wire is not None and wire.gid is not None:
+            wire.mesh.poll()  # the batched wire's poses
+        live = [sh for sh in shells if sh.live]
+        if not live:
+            return
+        outs = core.step_realtime(live[0]._sim_now())
+        if outs is None:
+            return
+        for nd, out in zip(core.nodes, outs, strict=True):
+            sh = self.shells[nd.uav]
+            if sh.live:
+                sh._publish(out)
+        self._mark(live, time.perf_counter() - c0)
+        if shells[0].loop.time() > due + period:
+            for sh in live:
+                sh.deadline_misses += 1
+
+    def _mark(self, members: list[AgentShell], dt: float) -> None:
+        """The group's step time for each member; the clock readings of its report's
+        window, every CPU_MARK_EVERY steps."""
+        self._steps += 1
+        mark = None
+        if self._steps == 1 or self._steps % CPU_MARK_EVERY == 0:
+            mark = (time.perf_counter(), time.process_time())
+        for sh in members:
+            sh._step_s.append(dt)
+            if mark is not None:
+                sh._mark_step(mark)
 
     def note(self, node: AgentNode) -> None:
         """Lockstep: ``node`` got a message; once every member is ready (and still flies),
@@ -651,16 +736,7 @@ class Composer:
         outs = core.step_lockstep()
         for nd, out in zip(core.nodes, outs, strict=True):
             self.shells[nd.uav]._publish(out)
-        dt = time.perf_counter() - t0
-        self._steps += 1
-        mark = None  # one clock reading for the group, every CPU_MARK_EVERY steps
-        if self._steps == 1 or self._steps % CPU_MARK_EVERY == 0:
-            mark = (time.perf_counter(), time.process_time())
-        for nd in core.nodes:
-            sh = self.shells[nd.uav]
-            sh._step_s.append(dt)
-            if mark is not None:
-                sh._mark_step(mark)
+        self._mark([self.shells[nd.uav] for nd in core.nodes], time.perf_counter() - t0)
 
 
 def _rss_mb() -> float:
@@ -707,6 +783,10 @@ async def _amain(group: Sequence[AgentOptions]) -> int:
     try:
         status, sig = await until_signal(every())
     finally:
+        if composer is not None and composer.task is not None:
+            composer.task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):  # a raise: _ended said it
+                await composer.task
         mesh.close()
     if sig:
         log.info("stopped by signal %d", sig)
