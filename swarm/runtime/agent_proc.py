@@ -354,8 +354,8 @@ class AgentShell:
         c0 = time.perf_counter()
         assert self.mesh is not None
         self.mesh.poll()  # the inputs that came since the last period (they do not wake it)
-        if self.group is not None and self.group.gid is not None:
-            self.group.mesh.poll()  # the batched wire's poses
+        if self.group is not None:
+            self.group.mesh.poll()  # the process's own: a composed process's tick, the batched wire's poses
         if self.node is None or self.finished.is_set():
             return
         out = node.step_realtime(self._sim_now())
@@ -417,7 +417,11 @@ class AgentShell:
             # lockstep: every message, in order, each waking the agent (it steps on the last
             # of a tick); realtime: the newest per key, read at each control period (the
             # world's keys from zenoh's rings; the leaders' states: _listen)
-            inputs = [keys.obstacles(opts.uav), keys.tick]
+            inputs = [keys.obstacles(opts.uav)]
+            if self.composer is None:
+                inputs.append(keys.tick)
+            else:  # the process's agents share one subscription (one decode a tick)
+                self.composer.listen_tick(shared, node.lockstep)
             if not batched:
                 inputs.append(keys.pose(opts.uav))
                 if node.safety:  # the other UAVs it senses: the safety filter's input
@@ -633,6 +637,30 @@ class Composer:
         self._ready: set[int] = set()
         self._steps = 0
         self.task: asyncio.Task[None] | None = None
+        self._tick_sub = False
+
+    def listen_tick(self, mesh: Mesh, lockstep: bool) -> None:
+        """Subscribe the process (once) to the world's tick, handed to every member that
+        has its node (lockstep: each tick, in order; realtime: the newest, at each period)."""
+        if self._tick_sub:
+            return
+        self._tick_sub = True
+        if lockstep:
+            mesh.subscribe(mesh.keys.tick, self._on_tick, every=True)
+        else:
+            mesh.subscribe_polled(mesh.keys.tick, self._on_tick)
+
+    def _on_tick(self, key: str, payload: bytes) -> None:
+        shells = list(self.shells.values())
+        try:
+            msg = codec.decode("tick", payload)
+        except DecodeError as e:
+            shells[0]._reject(e)
+            return
+        now = time.time_ns()
+        for sh in shells:
+            if sh.node is not None:
+                sh.on_message("tick", msg, 0, now)
 
     @property
     def realtime_group(self) -> bool:
@@ -690,8 +718,8 @@ class Composer:
             if sh.mesh is not None:
                 sh.mesh.poll()
         wire = shells[0].group
-        if wire is not None and wire.gid is not None:
-            wire.mesh.poll()  # the batched wire's poses
+        if wire is not None:
+            wire.mesh.poll()  # the process's own: the tick, the batched wire's poses
         live = [sh for sh in shells if sh.live]
         if not live:
             return
