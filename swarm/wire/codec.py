@@ -228,10 +228,9 @@ def _entries(entry_kind: str) -> Check:
         allowed = _NAMES[entry_kind] - {"v", "kind"}
         out = []
         for j, e in enumerate(items):
-            f = f"{name}[{j}]"
             if type(e) is not dict:
-                raise DecodeError(kind, f, f"must be a map, got {type(e).__name__}")
-            out.append(cls(**_fields(kind, entry_kind, e, allowed, f"{f}.")))
+                raise DecodeError(kind, f"{name}[{j}]", f"must be a map, got {type(e).__name__}")
+            out.append(cls(**_fields(kind, entry_kind, e, allowed, (name, j))))
         return tuple(out)
     return check
 
@@ -282,6 +281,10 @@ _SPECS["cmds"] = (CommandBatch, (("seq", _uint), ("t_s", _float), ("cmds", _CMD_
 KINDS: tuple[str, ...] = tuple(_SPECS)
 _KIND_OF: dict[type, str] = {cls: k for k, (cls, _) in _SPECS.items()}
 _NAMES = {k: frozenset(n for n, _ in fs) | {"v", "kind"} for k, (_, fs) in _SPECS.items()}
+# the fields whose valid values _fields takes inline: (name, check, which inline test)
+_F_OTHER, _F_FLOAT, _F_UINT, _F_MODE = range(4)
+_INLINE = {_float: _F_FLOAT, _uint: _F_UINT, _mode: _F_MODE}
+_FAST = {k: tuple((n, c, _INLINE.get(c, _F_OTHER)) for n, c in fs) for k, (_, fs) in _SPECS.items()}
 
 # encoders: how each field's value is put on the wire (plain Python types only)
 _ENC: dict[Check, Callable[[Any], Any]] = {
@@ -394,19 +397,38 @@ def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | 
 
 
 def _fields(kind: str, entry_kind: str, obj: dict[str, Any], allowed: frozenset[str],
-            prefix: str = "") -> dict[str, Any]:
-    """The checked fields of ``obj``, a map of ``entry_kind``'s fields (a message, or an entry
-    of a batch of ``kind`` whose field names start with ``prefix``): exactly those of
-    ``allowed``, each by its check."""
+            entry: tuple[str, int] | None = None) -> dict[str, Any]:
+    """The checked fields of ``obj``, a map of ``entry_kind``'s fields (a message, or entry
+    ``entry = (list name, index)`` of a batch of ``kind``, whose field names then start
+    with ``<list name>[<index>].``): exactly those of ``allowed``, each by its check.
+
+    A plain number within its field's bounds is taken inline (what its check would
+    return, without the call); anything else goes through the check, which says what is
+    wrong."""
+    prefix = f"{entry[0]}[{entry[1]}]." if entry is not None else ""
     if len(obj) != len(allowed):
         for k in obj:
             if k not in allowed:
                 raise DecodeError(kind, f"{prefix}{k!s:.40}" if prefix else str(k), "unknown field")
     values = {}
-    for name, check in _SPECS[entry_kind][1]:
+    lo, hi = -MAX_ABS, MAX_ABS
+    for name, check, fast in _FAST[entry_kind]:
         if name not in obj:
             raise DecodeError(kind, prefix + name, "missing")
-        values[name] = check(kind, prefix + name, obj[name])
+        v = obj[name]
+        t = type(v)
+        if fast == _F_FLOAT:
+            if t is float and lo <= v <= hi:
+                values[name] = v
+                continue
+        elif fast == _F_UINT:
+            if t is int and 0 <= v <= UINT_MAX:
+                values[name] = v
+                continue
+        elif fast == _F_MODE and t is int and v in _MODES:
+            values[name] = v
+            continue
+        values[name] = check(kind, prefix + name, v)
     if entry_kind == "neighbors":
         _check_neighbors(values, kind, prefix)
     return values
