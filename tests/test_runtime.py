@@ -264,8 +264,8 @@ def test_rogue_publisher_is_dropped_and_counted(tmp_path: Path, watch_factory: A
                         pub.put(p)
                         sent[kind] += 1
                     pub.undeclare()
-            # a probe sent last, on its own key: once the world's rejection count of
-            # "unknown" moves, everything sent before it has arrived (same session, FIFO)
+            # on a key of no protocol message: the world does not subscribe to it (a
+            # monitor counts such samples), so it is not in the world's counts
             rogue.put(f"{keys.prefix}/rogue/probe", b"x")
         finally:
             rogue.close()
@@ -276,8 +276,9 @@ def test_rogue_publisher_is_dropped_and_counted(tmp_path: Path, watch_factory: A
     assert launcher.returncode == 0, stderr
     m = metrics(out)
     rej = m["rejected_messages"]
-    assert rej["state"] == sent["state"] and rej["cmd"] == sent["cmd"], (rej, sent)
-    assert rej["unknown"] == 1
+    # the world takes in commands (every bad one counted), not states (no [faults] table:
+    # it has no use for them; their receivers check them, below) nor unknown keys
+    assert rej["cmd"] == sent["cmd"] and rej.get("state", 0) == 0 and rej.get("unknown", 0) == 0, (rej, sent)
     assert m["lost"] == []
     # the run says what it saw: degraded (exit 0), by the rejected messages only
     # every agent listens to the states of each UAV one loss can make its leader (its
@@ -288,7 +289,7 @@ def test_rogue_publisher_is_dropped_and_counted(tmp_path: Path, watch_factory: A
     per = len(rogue_payloads(1, "state"))
     heard = {u: per * len(listens[u] & {1, 2, 3}) for u in f.ids}
     assert heard == {1: 0, 2: 2 * per, 3: 2 * per, 4: 2 * per, 5: 2 * per}
-    total = sent["state"] + sent["cmd"] + 1 + sum(heard.values())
+    total = sent["cmd"] + sum(heard.values())
     assert m["verdict"] == {"status": "degraded",
                             "reasons": [f"{total} messages rejected as invalid (bound 0)"]}, m["verdict"]
     assert_v_straight_acceptance(m)

@@ -231,12 +231,17 @@ async def _run(s: Scenario, opts: WorldOptions) -> RunResult:
                               "choose another run id")
         shell = WorldShell(s, opts, mesh)
         mesh.inbox.on_error = shell.on_error
-        # lockstep: every message, in order (nothing may be lost), each waking the world;
-        # realtime: the newest per key, the commands and states read at each tick (they do
-        # not wake it: one wake-up a tick, not one per UAV)
+        # what the world takes in: the agents' commands (per UAV, or a process's batch),
+        # their reports, another world's tick, and with a [faults] table their states (the
+        # stale-link ledger); not every state of every UAV each tick, which it would only
+        # check (their receivers check them), nor what else is put under the run (a
+        # monitor counts that). Lockstep: every message, in order (nothing may be lost),
+        # each waking the world; realtime: the newest per key, the commands and states
+        # read at each tick (one wake-up a tick, not one per UAV)
         lockstep = opts.engine is Engine.LOCKSTEP
-        mesh.subscribe(keys.all, shell.on_data, remote_only=True, every=lockstep,
-                       wake=True if lockstep else _wakes_world)
+        for key in world_inputs(keys, stale_ledger=s.faults is not None):
+            mesh.subscribe(key, shell.on_data, remote_only=True, every=lockstep,
+                           wake=True if lockstep else _wakes_world)
         mesh.watch_liveliness(f"{keys.prefix}/alive/uav/*", shell.on_alive)
         mesh.watch_liveliness(keys.alive_world_ids, shell.on_world_id)
         mesh.queryable(keys.config, shell.on_query)
@@ -245,6 +250,17 @@ async def _run(s: Scenario, opts: WorldOptions) -> RunResult:
         return await shell.run()
     finally:
         mesh.close()
+
+
+def world_inputs(keys: Keys, *, stale_ledger: bool) -> list[str]:
+    """The key expressions the world subscribes to (docs/PROTOCOL.md, "Keys"). With the
+    stale-link ledger, the whole run on one subscription: a UAV's state of tick k must
+    reach the world before its command of tick k, and zenoh keeps that order within one
+    subscriber only (on two, the ledger was seen to differ from the in-process engine's)."""
+    p = keys.prefix
+    if stale_ledger:
+        return [keys.all]
+    return [f"{p}/uav/*/cmd", f"{p}/group/*/cmds", f"{p}/uav/*/report", keys.tick]
 
 
 def _wakes_world(key: str) -> bool:
