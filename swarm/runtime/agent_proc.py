@@ -13,7 +13,7 @@ import logging
 import os
 import resource
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -327,23 +327,11 @@ class AgentShell:
     async def _realtime_loop(self) -> None:
         node = self.node
         assert node is not None
-        period = 1.0 / node.s.control.rate_hz
-        loop = self.loop
-        t0 = loop.time()
-        j = 0
-        while not self.finished.is_set():
-            j += 1
-            due = t0 + j * period
-            await asyncio.sleep(max(0.0, due - loop.time()))  # yields also when behind
-            woke = loop.time()
-            if woke >= due + period:  # overslept whole periods: each one missed its deadline
-                skipped = int((woke - due) / period)
-                self.deadline_misses += skipped
-                j += skipped
-                due = t0 + j * period
-            if self.finished.is_set():
-                break
-            self.realtime_step(due, period)
+        await control_timer(self.loop, 1.0 / node.s.control.rate_hz, self.finished.is_set,
+                            self.realtime_step, self._missed)
+
+    def _missed(self, periods: int) -> None:
+        self.deadline_misses += periods
 
     def realtime_step(self, due: float, period: float) -> None:
         """One control period due at loop time ``due``: step, publish, count a deadline
@@ -690,22 +678,14 @@ class Composer:
     async def _realtime_loop(self, period: float) -> None:
         """The process's control timer (:meth:`AgentShell._realtime_loop`, for the group)."""
         shells = list(self.shells.values())
-        loop = shells[0].loop
-        t0 = loop.time()
-        j = 0
-        while not all(sh.finished.is_set() for sh in shells):
-            j += 1
-            due = t0 + j * period
-            await asyncio.sleep(max(0.0, due - loop.time()))  # yields also when behind
-            woke = loop.time()
-            if woke >= due + period:  # overslept whole periods: each one missed its deadline
-                skipped = int((woke - due) / period)
-                for sh in shells:
-                    if sh.live:
-                        sh.deadline_misses += skipped
-                j += skipped
-                due = t0 + j * period
-            self.realtime_step(due, period)
+
+        def missed(periods: int) -> None:
+            for sh in shells:
+                if sh.live:
+                    sh.deadline_misses += periods
+
+        await control_timer(shells[0].loop, period, lambda: all(sh.finished.is_set() for sh in shells),
+                            self.realtime_step, missed)
 
     def realtime_step(self, due: float, period: float) -> None:
         """One control period of the group due at loop time ``due``: every member's inputs,
@@ -765,6 +745,28 @@ class Composer:
         for nd, out in zip(core.nodes, outs, strict=True):
             self.shells[nd.uav]._publish(out)
         self._mark([self.shells[nd.uav] for nd in core.nodes], time.perf_counter() - t0)
+
+
+async def control_timer(loop: asyncio.AbstractEventLoop, period: float, done: Callable[[], bool],
+                        step: Callable[[float, float], None], missed: Callable[[int], None]) -> None:
+    """A realtime control timer: ``step(due, period)`` at every period due on the loop's
+    clock until ``done()``; whole periods overslept are ``missed(n)`` (each one a missed
+    deadline) and skipped."""
+    t0 = loop.time()
+    j = 0
+    while not done():
+        j += 1
+        due = t0 + j * period
+        await asyncio.sleep(max(0.0, due - loop.time()))  # yields also when behind
+        woke = loop.time()
+        if woke >= due + period:  # overslept whole periods: each one missed its deadline
+            skipped = int((woke - due) / period)
+            missed(skipped)
+            j += skipped
+            due = t0 + j * period
+        if done():
+            break
+        step(due, period)
 
 
 def _rss_mb() -> float:
