@@ -560,7 +560,6 @@ class GroupCore:
         if len({nd.engine for nd in nodes}) != 1:
             raise SwarmError("a group's agents fly one engine")
         self.nodes = nodes
-        self.lockstep = n0.lockstep
         self.batch = batch_for(n0.s, n0.f, [nd.index for nd in nodes], n0.engine)
         for r, nd in enumerate(nodes):
             nd.batch, nd.row, nd.shared = self.batch, r, True
@@ -630,7 +629,6 @@ class GroupCore:
         for nd in self.nodes:
             nd.next_seq += 1
         return outs
-
 
     def step_realtime(self, now: float, *, wall_ns: int = 0) -> list[Outputs] | None:
         """One control period of every member at the simulated time ``now`` on the newest

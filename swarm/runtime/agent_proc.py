@@ -280,12 +280,13 @@ class AgentShell:
     # ---- publishing
     def _mark_step(self, mark: tuple[float, float] | None = None) -> None:
         """The flight window of the report: its first step and (every
-        :data:`CPU_MARK_EVERY` steps) the newest, with the process's CPU clock."""
+        :data:`CPU_MARK_EVERY` steps) the newest, with the process's CPU clock
+        (:func:`cpu_mark`; ``mark``: a group's reading)."""
         if mark is None:
             self._marks += 1
-            if self._first_step is not None and self._marks % CPU_MARK_EVERY:
+            mark = cpu_mark(self._marks)
+            if mark is None:
                 return
-            mark = (time.perf_counter(), time.process_time())
         if self._first_step is None:
             self._first_step = mark
         self._last_step = mark
@@ -719,9 +720,7 @@ class Composer:
         """The group's step time for each member; the clock readings of its report's
         window, every CPU_MARK_EVERY steps."""
         self._steps += 1
-        mark = None
-        if self._steps == 1 or self._steps % CPU_MARK_EVERY == 0:
-            mark = (time.perf_counter(), time.process_time())
+        mark = cpu_mark(self._steps)
         for sh in members:
             sh._step_s.append(dt)
             if mark is not None:
@@ -745,6 +744,14 @@ class Composer:
         for nd, out in zip(core.nodes, outs, strict=True):
             self.shells[nd.uav]._publish(out)
         self._mark([self.shells[nd.uav] for nd in core.nodes], time.perf_counter() - t0)
+
+
+def cpu_mark(step: int) -> tuple[float, float] | None:
+    """The clocks (perf_counter, process CPU) at control step ``step`` (from 1) if it is the
+    first or a multiple of :data:`CPU_MARK_EVERY`, else None."""
+    if step == 1 or step % CPU_MARK_EVERY == 0:
+        return time.perf_counter(), time.process_time()
+    return None
 
 
 async def control_timer(loop: asyncio.AbstractEventLoop, period: float, done: Callable[[], bool],

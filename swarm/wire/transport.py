@@ -6,7 +6,9 @@ Conventions (docs/PROTOCOL.md): every session is explicit (``connect`` /
 under ``swarm/<run>/``, and zenoh callbacks never block and never call zenoh:
 they copy the payload and hand it to the event loop with
 ``loop.call_soon_threadsafe`` (coalesced: one wake-up drains the samples queued
-when it runs, then yields to the loop and re-arms if more arrived).
+when it runs, then yields to the loop and re-arms if more arrived), or queue it
+without a wake-up; inputs read once a period stay in zenoh rings instead
+(:class:`Inbox`, :meth:`Mesh.subscribe_polled`).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ log = logging.getLogger(__name__)
 EXPRESS = os.environ.get("SWARM_ZENOH_EXPRESS", "0") == "1"  # for measurements
 # for measurements: every sample wakes the event loop, also on subscriptions that would
 # wait for the next poll (a realtime agent's control period, the world's tick): the
-# receive path before they did (bench/bench_agent_floor.py --compare)
+# receive path before they did (bench/bench_agent_floor.py --agent-rx wake)
 WAKE_ALWAYS = os.environ.get("SWARM_RX_WAKE", "0") == "1"
 FAILOVER_OPEN_TIMEOUT_MS = 1000  # several routers: the time a client gives one to answer
 DEFAULT_LEASE_MS = 1000  # agents: a frozen process is noticed after about 0.75 s
@@ -390,9 +392,9 @@ class Inbox:
         ``wake=False`` callbacks (and anything else waiting)."""
         kind_of = key_kind
         for sub, key, handler, timed in rings:
-            newest, n, big = None, 0, 0
+            newest, n, big, cap = None, 0, 0, max_bytes(key)
             while (smp := sub.try_recv()) is not None:
-                if len(smp.payload) > max_bytes(key):
+                if len(smp.payload) > cap:
                     big += 1
                     continue
                 newest = smp
