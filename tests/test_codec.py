@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 
@@ -252,3 +253,10 @@ def test_tick_carries_the_rejoining_uavs() -> None:
     w = codec.to_wire(t)
     w.pop("rejoining")
     assert _reject(msgpack.packb(w), "tick", None).field == "rejoining"
+
+
+@settings(max_examples=50, deadline=None)
+@given(msg=states, ns=u63)
+def test_a_stamped_state_is_the_state_with_its_wall_clock(msg: StateMsg, ns: int) -> None:
+    """StateMsg.stamped, the publisher's fast copy, equals dataclasses.replace (every field)."""
+    assert msg.stamped(ns) == dataclasses.replace(msg, wall_ns=ns)

@@ -211,3 +211,32 @@ def test_what_agents_listen_to_grows_linearly_with_the_formation() -> None:
     f = s.flight_formation
     total = sum(len(AgentNode(s, f, u, engine=e).listen) for u in f.ids[::10] for e in ("lockstep", "realtime"))
     assert total <= 3 * 2 * len(f.ids[::10])
+
+
+def test_step_rows_are_the_values_float_and_int_give() -> None:
+    """A batch step's outputs read per member as Python lists (StepRows): each value and
+    type is what float() / int() of the NumPy element gives, bit for bit."""
+    import math
+
+    import numpy as np
+
+    from swarm.core.agent.batch import StepOutput
+    from swarm.runtime.agent_node import StepRows
+
+    rng = np.random.default_rng(3)
+    n = 9
+    out = StepOutput(cmd=rng.normal(size=(n, 3)) * 1e3, mode=rng.integers(0, 4, n), a_m=-rng.random(n),
+                     target=rng.normal(size=(n, 2)), dy_cmd=rng.normal(size=n),
+                     safety=rng.integers(0, 3, n).astype(np.int8))
+    out.cmd[0, 0] = -0.0
+    rows = StepRows.of(out)
+    for r in range(n):
+        for j in range(3):
+            v = rows.cmd[r][j]
+            assert type(v) is float and v == float(out.cmd[r, j])
+            assert math.copysign(1.0, v) == math.copysign(1.0, float(out.cmd[r, j]))
+        assert type(rows.mode[r]) is int and rows.mode[r] == int(out.mode[r])
+        assert type(rows.a_m[r]) is float and rows.a_m[r] == float(out.a_m[r])
+        assert rows.target[r] == [float(out.target[r, 0]), float(out.target[r, 1])]
+        assert rows.safety is not None and type(rows.safety[r]) is int and rows.safety[r] == int(out.safety[r])
+    assert StepRows.of(StepOutput(out.cmd, out.mode, out.a_m, out.target, out.dy_cmd)).safety is None

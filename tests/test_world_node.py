@@ -427,3 +427,33 @@ def test_a_token_back_within_the_grace_is_an_outage_one_that_stays_away_a_lost_u
     at_once.poll(0.0)
     at_once.on_alive(3, False, now=1.0)
     assert 3 in at_once.ledger.lost and not at_once.outages
+
+
+def test_obstacles_go_to_a_uav_exactly_when_its_sensed_set_changes() -> None:
+    """hex-straight, 24 s: each UAV's sensed obstacles change several times; the world sends
+    a UAV its obstacles at tick k if and only if the set it senses at k differs from the
+    one it sent that UAV last (the world compares rows, and reads only the rows that moved)."""
+    s = load_scenario("hex-straight", ["duration_s=24.0"])
+    bus = FakeBus(s, 0)
+    w = bus.world
+    seen: list[tuple[int, list[tuple[int, ...]]]] = []
+    send = w._send_tick
+
+    def spy(**kw: Any) -> None:
+        assert w._sensed is not None
+        seen.append((w.sim.k, [tuple(np.flatnonzero(r).tolist()) for r in w._sensed]))
+        send(**kw)
+
+    w._send_tick = spy  # type: ignore[method-assign]
+    bus.fly()
+    ids = list(bus.f.ids)
+    expect: set[tuple[int, int]] = set()
+    last: dict[int, tuple[int, ...] | None] = dict.fromkeys(ids)
+    for k, rows in seen:
+        for i, uid in enumerate(ids):
+            if rows[i] != last[uid]:
+                expect.add((uid, k))
+                last[uid] = rows[i]
+    got = {(m.uav, m.seq) for m in bus.sent if isinstance(m, ObstaclesMsg)}
+    assert got == expect
+    assert len(expect) > len(ids)  # the sets do change during the run

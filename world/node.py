@@ -146,6 +146,7 @@ class WorldNode:
         self._t0: float | None = None  # realtime: the shell's time of tick 0
         self._clearance: np.ndarray | None = None
         self._sensed: np.ndarray | None = None
+        self._sent_sensed: np.ndarray | None = None  # per UAV, the sensed row of its last obstacles
         self.finished_ticks = False  # the last tick is done: agents leaving now are not lost
         self.resends = 0
         self.late_ticks = 0
@@ -389,11 +390,24 @@ class WorldNode:
             ni, nj = nb
             ids = np.asarray(self.ids)
             cut = np.searchsorted(ni, np.arange(len(self.ids) + 1))
+        # the rows whose sensed set differs from the one last sent: only those are read
+        sent = self._sent_sensed
+        if sent is None or sent.shape != sensed.shape:
+            sent = self._sent_sensed = np.zeros_like(sensed)
+        moved = (sensed != sent).any(axis=1).tolist() if sensed.shape[1] else [False] * len(self.ids)
+        pl, psil, live = p.tolist(), psi.tolist(), alive.tolist()
         for i, uid in enumerate(self.ids):
-            if not alive[i] or (only is not None and uid not in only):
+            if not live[i] or (only is not None and uid not in only):
                 continue
-            seen = tuple(np.flatnonzero(sensed[i]).tolist()) if sensed.shape[1] else ()
-            if seen != self._last_obs[i] or only is not None:
+            last = self._last_obs[i]
+            seen: tuple[int, ...] = ()
+            if moved[i] or last is None:
+                if sensed.shape[1]:
+                    seen = tuple(np.flatnonzero(sensed[i]).tolist())
+                    sent[i] = sensed[i]
+            else:
+                seen = last
+            if seen != last or only is not None:
                 if seen != self._last_obs[i]:
                     self._last_obs[i] = seen
                     self._obs_seq[i] = k
@@ -405,8 +419,7 @@ class WorldNode:
                 out.append(Send(NeighborsMsg(uid, k, t, tuple(ids[js].tolist()),
                                              tuple(p[js].ravel().tolist()),
                                              tuple(sim.v[js].ravel().tolist()))))
-            out.append(Send(WorldPose(uid, k, t, float(p[i, 0]), float(p[i, 1]), float(psi[i]),
-                                      self._obs_seq[i])))
+            out.append(Send(WorldPose(uid, k, t, pl[i][0], pl[i][1], psil[i], self._obs_seq[i])))
         out.append(Send(self._tick_msg()))
 
     def _stale_rows(self) -> np.ndarray:

@@ -25,6 +25,11 @@ class StateMsg:
     stale: tuple[int, ...] = ()  # ids of leaders whose newest state is older than the limit
     wall_ns: int = 0  # sender's wall clock at publish, ns (latency measurement only)
 
+    def stamped(self, wall_ns: int) -> StateMsg:
+        """This state stamped at publish (``dataclasses.replace``, at a third of its cost)."""
+        return StateMsg(self.uav, self.seq, self.t_s, self.x_m, self.y_m, self.psi_rad, self.a_m,
+                        self.mode, self.stale, wall_ns)
+
 
 @dataclass(frozen=True)
 class CommandMsg:

@@ -509,7 +509,8 @@ class AgentNode:
         b.on_obstacles(self._obstacle_set(pose))
         if self.safety:
             b.on_neighbors(self._neighbors_at(pose.seq))
-        return self._emit(b.step(now=now), pose, wall_ns)
+        out = b.step(now=now)
+        return self._emit(out, StepRows.of(out), pose, wall_ns)
 
     def _obstacle_set(self, pose: WorldPose) -> ObstacleSet:
         """The obstacles in force, placed at the pose's t_k."""
@@ -523,15 +524,15 @@ class AgentNode:
             self._obs_set = self._obs_motion.at(pose.t_s)
         return self._obs_set
 
-    def _emit(self, out: StepOutput, pose: WorldPose, wall_ns: int) -> Outputs:
-        """This UAV's command and state from its row of a batch's step."""
+    def _emit(self, out: StepOutput, rows: StepRows, pose: WorldPose, wall_ns: int) -> Outputs:
+        """This UAV's command and state from its row of a batch's step (``rows``: the step's
+        arrays as Python lists, made once for every member)."""
         r = self.row
         self.steps += 1
-        u = out.cmd[r]
-        mode, a_m = int(out.mode[r]), float(out.a_m[r])
-        cmd = CommandReport(self.uav, pose.seq, pose.t_s, float(u[0]), float(u[1]), float(u[2]),
-                            mode, a_m, float(out.target[r, 0]), float(out.target[r, 1]),
-                            int(out.safety[r]) if out.safety is not None else 0)
+        u, (tx, ty) = rows.cmd[r], rows.target[r]
+        mode, a_m = rows.mode[r], rows.a_m[r]
+        cmd = CommandReport(self.uav, pose.seq, pose.t_s, u[0], u[1], u[2], mode, a_m, tx, ty,
+                            rows.safety[r] if rows.safety is not None else 0)
         stale: tuple[int, ...] = ()
         b = self.batch
         if out.stale is not None and b.is_follower[r] and out.stale[r].any():  # formation order
@@ -543,6 +544,23 @@ class AgentNode:
         self.prev_state = self.last.state if self.last is not None else None
         self.last = Outputs(cmd, state)
         return self.last
+
+
+@dataclass(frozen=True, slots=True)
+class StepRows:
+    """A batch step's outputs as Python lists (floats and ints, the values ``float()`` and
+    ``int()`` give of each element): read per member without a NumPy scalar each."""
+
+    cmd: list[list[float]]
+    mode: list[int]
+    a_m: list[float]
+    target: list[list[float]]
+    safety: list[int] | None
+
+    @classmethod
+    def of(cls, out: StepOutput) -> StepRows:
+        return cls(out.cmd.tolist(), out.mode.tolist(), out.a_m.tolist(), out.target.tolist(),
+                   out.safety.tolist() if out.safety is not None else None)
 
 
 class GroupCore:
@@ -615,7 +633,8 @@ class GroupCore:
             b.on_neighbors(Neighbors(np.concatenate([np.full(x.row.size, r, dtype=int) for r, x in enumerate(parts)]),
                                      np.concatenate([x.p for x in parts]), np.concatenate([x.v for x in parts])))
         out = b.step(now=now)
-        return [nd._emit(out, p, wall_ns) for nd, p in zip(self.nodes, poses, strict=True)]
+        rows = StepRows.of(out)
+        return [nd._emit(out, rows, p, wall_ns) for nd, p in zip(self.nodes, poses, strict=True)]
 
     def step_lockstep(self, *, wall_ns: int = 0) -> list[Outputs]:
         """Tick k of every member (all :meth:`ready`), in formation order."""

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import logging
 import os
 import resource
@@ -81,6 +80,7 @@ class AgentShell:
         self._pub_report: Any = None
         self._pose_rx = 0.0  # loop time at which the newest pose arrived
         self.local_followers: list[AgentShell] = []  # agents of this process listening to this UAV
+        self.handover: Handover | None = None  # the process's hand-over of states to them
         self._step_s: list[float] = []
         self.deadline_misses = 0
         self._first_step: tuple[float, float] | None = None  # (perf_counter, process CPU)
@@ -189,7 +189,7 @@ class AgentShell:
         self.on_message(kind, msg, rx_ns, loop_ns, payload)
 
     def on_message(self, kind: str, msg: Any, rx_ns: int = 0, loop_ns: int = 0,
-                   payload: bytes = b"") -> None:
+                   payload: bytes | None = None) -> None:
         """A decoded message for this UAV (from its own keys, or an entry of its process's
         batch); ``payload``: its bytes (a leader's state: the fault layer may corrupt them)."""
         node = self.node
@@ -250,10 +250,11 @@ class AgentShell:
                                   every=node.lockstep, wake=node.lockstep)
         log.debug("listening to uav %d", lid)
 
-    def _on_local_state(self, state: StateMsg, payload: bytes) -> None:
-        """A state published by a leader of this process: what the router would bring."""
-        ns = time.time_ns()
-        self.on_message("state", state, ns, ns, payload)
+    def _on_local_state(self, state: StateMsg, ns: int) -> None:
+        """A state published by a leader of this process at wall clock ``ns``'s hand-over:
+        what the router would bring (without its bytes: a link that may corrupt them
+        encodes the state itself, :meth:`AgentNode._transmit`)."""
+        self.on_message("state", state, ns, ns, None)
 
     @staticmethod
     def _state_rank(node: AgentNode, lid: int) -> Any:
@@ -301,11 +302,13 @@ class AgentShell:
             self.group.put_cmd(self, out.cmd)
 
     def _publish_state(self, state: StateMsg) -> None:
-        state = dataclasses.replace(state, wall_ns=time.time_ns())
-        payload = codec.encode(state)
-        self._pub_state.put(payload)
-        for f in self.local_followers:  # after this handler: as a sample from the router would
-            self.loop.call_soon(f._on_local_state, state, payload)
+        """Put the state, stamped with the wall clock, and hand it to the followers flown by
+        this process (zenoh drops a put no subscriber matches)."""
+        state = state.stamped(time.time_ns())
+        self._pub_state.put(codec.encode(state))
+        if self.local_followers:  # after this handler: as a sample from the router would
+            assert self.handover is not None
+            self.handover.post(self.local_followers, state)
 
     def _republish(self) -> None:
         node = self.node
@@ -606,6 +609,28 @@ class GroupWire:
             self._pub.put(codec.encode(CommandBatch(seq, max(c.t_s for c in cmds), cmds)))
 
 
+class Handover:
+    """The states a process's leaders hand to followers it also flies: gathered during a
+    handler and delivered in one event-loop callback after it, in the order published (as
+    the router would bring them, after the handler; not one callback per follower)."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self._queue: list[tuple[list[AgentShell], StateMsg]] = []
+
+    def post(self, followers: list[AgentShell], state: StateMsg) -> None:
+        if not self._queue:
+            self.loop.call_soon(self._deliver)
+        self._queue.append((followers, state))
+
+    def _deliver(self) -> None:
+        queue, self._queue = self._queue, []
+        ns = time.time_ns()
+        for followers, state in queue:
+            for f in followers:
+                f._on_local_state(state, ns)
+
+
 class Composer:
     """Several agents of one process stepping as one batch (:class:`GroupCore`), formed
     when the last of them has its node (before its token: no tick comes before). Lockstep:
@@ -695,12 +720,10 @@ class Composer:
         assert core is not None
         c0 = time.perf_counter()
         shells = list(self.shells.values())
-        for sh in shells:
-            if sh.mesh is not None:
-                sh.mesh.poll()
         wire = shells[0].group
-        if wire is not None:
-            wire.mesh.poll()  # the process's own: the tick, the batched wire's poses
+        assert wire is not None
+        # every member's inputs and the process's own (the tick, the batched wire's poses)
+        wire.mesh.poll(*(sh.mesh for sh in shells if sh.mesh is not None))
         live = [sh for sh in shells if sh.live]
         if not live:
             return
@@ -795,8 +818,9 @@ async def _amain(group: Sequence[AgentOptions]) -> int:
     by_uav = {sh.opts.uav: sh for sh in shells}
     wire = GroupWire(by_uav, mesh)
     composer = Composer(by_uav) if len(shells) > 1 else None
+    handover = Handover(loop)
     for sh in shells:
-        sh.group, sh.composer, sh.peers = wire, composer, by_uav
+        sh.group, sh.composer, sh.peers, sh.handover = wire, composer, by_uav, handover
 
     def on_error(e: BaseException) -> None:  # a handler raised (of which agent is not known)
         for sh in shells:

@@ -296,11 +296,18 @@ _ENC: dict[Check, Callable[[Any], Any]] = {
     _POSE_ENTRIES: lambda v: [_entry(m) for m in v], _NB_ENTRIES: lambda v: [_entry(m) for m in v],
     _CMD_ENTRIES: lambda v: [_entry(m) for m in v],
 }
+# per message type, each field's name and encoder, in wire order
+_ENC_OF: dict[type, tuple[tuple[str, Callable[[Any], Any]], ...]] = {
+    cls: tuple((name, _ENC[check]) for name, check in fs) for cls, fs in _SPECS.values()}
 
 
 def _entry(msg: Message) -> dict[str, Any]:
     """A per-UAV message's fields (no envelope): one entry of a batch."""
-    return {name: _ENC[check](getattr(msg, name)) for name, check in _SPECS[kind_of(msg)][1]}
+    try:
+        fields = _ENC_OF[type(msg)]
+    except KeyError:
+        raise TypeError(f"no wire form for {type(msg).__name__}") from None
+    return {name: enc(getattr(msg, name)) for name, enc in fields}
 
 
 def _enc_obstacle(o: dict[str, Any]) -> dict[str, Any]:
@@ -330,10 +337,9 @@ def kind_of(msg: Message) -> str:
 
 def to_wire(msg: Message) -> dict[str, Any]:
     """The msgpack map of ``msg`` (before packing)."""
-    kind = kind_of(msg)
-    d: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": kind}
-    for name, check in _SPECS[kind][1]:
-        d[name] = _ENC[check](getattr(msg, name))
+    d: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": kind_of(msg)}
+    for name, enc in _ENC_OF[type(msg)]:
+        d[name] = enc(getattr(msg, name))
     return d
 
 
@@ -405,8 +411,8 @@ def _fields(kind: str, entry_kind: str, obj: dict[str, Any], allowed: frozenset[
     A plain number within its field's bounds is taken inline (what its check would
     return, without the call); anything else goes through the check, which says what is
     wrong."""
-    prefix = f"{entry[0]}[{entry[1]}]." if entry is not None else ""
     if len(obj) != len(allowed):
+        prefix = _prefix(entry)
         for k in obj:
             if k not in allowed:
                 raise DecodeError(kind, f"{prefix}{k!s:.40}" if prefix else str(k), "unknown field")
@@ -414,7 +420,7 @@ def _fields(kind: str, entry_kind: str, obj: dict[str, Any], allowed: frozenset[
     lo, hi = -MAX_ABS, MAX_ABS
     for name, check, fast in _FAST[entry_kind]:
         if name not in obj:
-            raise DecodeError(kind, prefix + name, "missing")
+            raise DecodeError(kind, _prefix(entry) + name, "missing")
         v = obj[name]
         t = type(v)
         if fast == _F_FLOAT:
@@ -428,10 +434,15 @@ def _fields(kind: str, entry_kind: str, obj: dict[str, Any], allowed: frozenset[
         elif fast == _F_MODE and t is int and v in _MODES:
             values[name] = v
             continue
-        values[name] = check(kind, prefix + name, v)
+        values[name] = check(kind, _prefix(entry) + name, v)
     if entry_kind == "neighbors":
-        _check_neighbors(values, kind, prefix)
+        _check_neighbors(values, kind, _prefix(entry))
     return values
+
+
+def _prefix(entry: tuple[str, int] | None) -> str:
+    """The field names' prefix of entry ``(list name, index)`` of a batch ('' for none)."""
+    return f"{entry[0]}[{entry[1]}]." if entry is not None else ""
 
 
 def _check_neighbors(m: dict[str, Any], kind: str = "neighbors", prefix: str = "") -> None:

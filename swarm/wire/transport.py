@@ -571,10 +571,14 @@ class Mesh:
         self._entities.append(sub)
         return sub
 
-    def poll(self) -> None:
+    def poll(self, *scopes: Mesh) -> None:
         """What waits now: the newest sample of each of this mesh's (this scope's) polled
-        rings, then what the process's inbox holds (:meth:`Inbox.poll`)."""
-        self.inbox.poll(self._rings)
+        rings and of ``scopes``' (a composed process's agents: one pass for all), then
+        what the process's inbox holds (:meth:`Inbox.poll`)."""
+        rings = self._rings
+        if scopes:
+            rings = [*rings, *(r for m in scopes for r in m._rings)]
+        self.inbox.poll(rings)
 
     def watch_liveliness(self, key: str, handler: Callable[[str, bool], None]) -> zenoh.Subscriber:
         """Liveliness subscriber with history: current tokens arrive as PUT first."""
