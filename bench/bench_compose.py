@@ -13,7 +13,8 @@ a period (docs/PROTOCOL.md, "When a sample is read"); ``:e`` with ``SWARM_GROUP_
 each composed agent on its own timer, stepping its own batch of one (before), instead of
 the process's agents as one batch on one timer. The router's CPU is over its life.
 
-Prints a markdown table and writes bench/results/compose.json.
+Prints a markdown table (with ``--repeat R``, then each case's median over its R runs) and
+writes bench/results/compose.json, with the commit measured.
 """
 
 from __future__ import annotations
@@ -98,27 +99,41 @@ def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav", rx: st
             "verdict": m["verdict"]["status"], "wall_s": round(wall, 1)}
 
 
+def _commit() -> str:
+    """The commit measured (``git describe``; '-dirty' with uncommitted changes)."""
+    try:
+        return subprocess.run(["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--cases", default="21:1,21:7,21:21,51:17,51:51,101:25,101:25:b",
                     help="comma-separated N:K[:b][:w][:e] (N UAVs, K per agent process, b: batched wire, "
                          "w: every sample waking the loop, e: each agent its own timer; both as before)")
     ap.add_argument("--seconds", type=float, default=15.0)
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run the list of cases this many times over (interleaved: a noisy machine "
+                         "weighs on every case alike); the medians per case are printed after the table")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-compose-") as d:
-        for case in args.cases.split(","):
-            parts = case.split(":")
-            n, k = int(parts[0]), int(parts[1])
-            wire = "batched" if "b" in parts[2:] else "per-uav"
-            rx = "wake" if "w" in parts[2:] else "polled"
-            each = "e" in parts[2:]
-            print(f"N={n} K={k} {wire} {rx} {'each' if each else 'group'} ...", flush=True)
-            rows.append(one(Path(d), n, k, args.seconds, wire, rx, each))
-            print(rows[-1], flush=True)
+        for rep in range(args.repeat):
+            for case in args.cases.split(","):
+                parts = case.split(":")
+                n, k = int(parts[0]), int(parts[1])
+                wire = "batched" if "b" in parts[2:] else "per-uav"
+                rx = "wake" if "w" in parts[2:] else "polled"
+                each = "e" in parts[2:]
+                print(f"[{rep + 1}/{args.repeat}] N={n} K={k} {wire} {rx} {'each' if each else 'group'} ...",
+                      flush=True)
+                rows.append({"case": case, "repeat": rep, **one(Path(d), n, k, args.seconds, wire, rx, each)})
+                print(rows[-1], flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "cpus": os.cpu_count(),
-                                   "rows": rows}, indent=2) + "\n")
+                                   "commit": _commit(), "rows": rows}, indent=2) + "\n")
     print()
     print("| UAVs | UAVs per process | wire | receive | timer | processes | deadlines met | agent CPU per UAV | "
           "RSS per process / per UAV | world CPU | router CPU | world late ticks | "
@@ -137,6 +152,20 @@ def main() -> int:
               f"{r['rx_latency_us'].get('p50', 0) / 1e3:.1f} / {r['rx_latency_us'].get('p99', 0) / 1e3:.1f} ms | "
               f"{r['latency_us'].get('p50', 0) / 1e3:.1f} / {r['latency_us'].get('p99', 0) / 1e3:.1f} ms | "
               f"{r['verdict']} |")
+    if args.repeat > 1:
+        print("\n| case | runs | deadlines met, median (min - max) | runs >= 99 % | agent CPU per UAV, median | "
+              "world CPU, median |")
+        print("| --- | ---: | ---: | ---: | ---: | ---: |")
+        for case in args.cases.split(","):
+            got = [r for r in rows if r["case"] == case and "deadlines_met" in r]
+            if not got:
+                print(f"| {case} | 0 | every run failed | | | |")
+                continue
+            met = [r["deadlines_met"] for r in got]
+            print(f"| {case} | {len(got)} | {100 * statistics.median(met):.2f} % ({100 * min(met):.2f} - "
+                  f"{100 * max(met):.2f} %) | {sum(r['ok'] for r in got)} | "
+                  f"{statistics.median(r['cpu_per_uav_pct'] for r in got):.2f} % | "
+                  f"{statistics.median(r['world_cpu_pct'] for r in got):.0f} % |")
     print(f"\nwritten: {RESULTS.relative_to(ROOT)}")
     return 0
 
