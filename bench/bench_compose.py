@@ -61,14 +61,18 @@ def router_cpu(p: subprocess.Popen[str], timeout_s: float) -> tuple[float | None
 
 
 def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav", rx: str = "polled",
-        each: bool = False) -> dict[str, Any]:
-    out = tmp / f"run-{n}-{k}-{wire}-{rx}-{'each' if each else 'group'}"
+        each: bool = False, unmatched: bool = False) -> dict[str, Any]:
+    out = tmp / f"run-{n}-{k}-{wire}-{rx}-{'each' if each else 'group'}{'-u' if unmatched else ''}"
+    tmp.mkdir(parents=True, exist_ok=True)
+    if out.exists():  # the same case twice in one repeat: its first run's metrics are not this one's
+        raise SystemExit(f"bench_compose: case {n}:{k} given twice in --cases")
     cmd = [sys.executable, "-m", "swarm", "run", "v-straight", "--engine", "realtime", "--out", str(out),
            "--no-figures", "--no-record", "--quiet", "--timeout-s", "180", "--agents-per-process", str(k),
            "--set", f'formation="v:{(n - 1) // 2}"', "--set", f"duration_s={seconds:g}", "--wire", wire]
     e = env()
     e["SWARM_RX_WAKE"] = "1" if rx == "wake" else "0"
     e["SWARM_GROUP_TIMER"] = "0" if each else "1"
+    e["SWARM_PUT_UNMATCHED"] = "1" if unmatched else "0"
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, env=e, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     router, err = router_cpu(p, seconds + 300)
@@ -111,8 +115,9 @@ def _commit() -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--cases", default="21:1,21:7,21:21,51:17,51:51,101:25,101:25:b",
-                    help="comma-separated N:K[:b][:w][:e] (N UAVs, K per agent process, b: batched wire, "
-                         "w: every sample waking the loop, e: each agent its own timer; both as before)")
+                    help="comma-separated N:K[:b][:w][:e][:u] (N UAVs, K per agent process, b: batched wire, "
+                         "w: every sample waking the loop, e: each agent its own timer, u: every state "
+                         "put; the last three as before)")
     ap.add_argument("--seconds", type=float, default=15.0)
     ap.add_argument("--repeat", type=int, default=1,
                     help="run the list of cases this many times over (interleaved: a noisy machine "
@@ -127,9 +132,11 @@ def main() -> int:
                 wire = "batched" if "b" in parts[2:] else "per-uav"
                 rx = "wake" if "w" in parts[2:] else "polled"
                 each = "e" in parts[2:]
+                unmatched = "u" in parts[2:]
                 print(f"[{rep + 1}/{args.repeat}] N={n} K={k} {wire} {rx} {'each' if each else 'group'} ...",
                       flush=True)
-                rows.append({"case": case, "repeat": rep, **one(Path(d), n, k, args.seconds, wire, rx, each)})
+                row = one(Path(d) / f"r{rep}", n, k, args.seconds, wire, rx, each, unmatched)
+                rows.append({"case": case, "repeat": rep, **row})
                 print(rows[-1], flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "cpus": os.cpu_count(),

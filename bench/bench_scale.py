@@ -10,7 +10,9 @@ world's "all N agents up" (its log), shut-down from the world's last tick to the
 launcher's exit; every run's reports must all be in (``runtime.agents``) and no process
 may outlive the launcher.
 
-Also draws ``docs/img/rtf_vs_n.png`` with the peers' published numbers beside ours.
+Also draws ``docs/img/rtf_vs_n.png`` with the peers' published numbers beside ours. A case
+``N:K:S:b`` (``--cases``) runs on the batched wire (``--wire batched``): one message per
+tick each way between the world and each agent process.
 
     PYTHONPATH=. python bench/bench_scale.py [--quick]
 """
@@ -50,12 +52,12 @@ def _stamp(line: str, day: dt.date) -> float:
     return dt.datetime.combine(day, t).timestamp()
 
 
-def one(tmp: Path, n: int, k: int, duration: float) -> dict[str, Any]:
-    out = tmp / f"run-{n}-{k}"
+def one(tmp: Path, n: int, k: int, duration: float, wire: str = "per-uav") -> dict[str, Any]:
+    out = tmp / f"run-{n}-{k}-{wire}"
     scen = ["hex-straight"] if n == 7 else ["v-straight", "--set", f'formation="v:{(n - 1) // 2}"']
     cmd = [sys.executable, "-m", "swarm", "run", *scen, "--engine", "lockstep", "--out", str(out),
            "--no-figures", "--no-record", "--quiet", "--timeout-s", "300", "--agents-per-process", str(k),
-           "--set", f"duration_s={duration:g}"]
+           "--set", f"duration_s={duration:g}", "--wire", wire]
     t0 = time.time()
     p = subprocess.Popen(cmd, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     kids: set[int] = set()
@@ -69,7 +71,7 @@ def one(tmp: Path, n: int, k: int, duration: float) -> dict[str, Any]:
     t_exit = time.time()
     left = [pid for pid in kids if psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE]
     if p.returncode != 0 or not (out / "metrics.json").exists():
-        return {"n": n, "k": k, "ok": False, "error": err[-400:]}
+        return {"n": n, "k": k, "wire": wire, "ok": False, "error": err[-400:]}
     m = json.loads((out / "metrics.json").read_text())
     rt = m["runtime"]
     day = dt.date.today()
@@ -79,7 +81,7 @@ def one(tmp: Path, n: int, k: int, duration: float) -> dict[str, Any]:
             up = _stamp(line, day)
         if "ticks in" in line:
             last = _stamp(line, day)
-    return {"n": n, "k": k, "processes": -(-n // k), "duration_s": duration, "ok": True,
+    return {"n": n, "k": k, "wire": wire, "processes": -(-n // k), "duration_s": duration, "ok": True,
             "rtf": round(duration / max(rt["wall_s"], 1e-9), 3), "wall_s": rt["wall_s"],
             "startup_s": round(up - t0, 2) if up else None, "shutdown_s": round(t_exit - last, 2) if last else None,
             "reports": len(rt["agents"]), "left_behind": len(left), "verdict": m["verdict"]["status"]}
@@ -107,8 +109,14 @@ def plot(rows: list[dict[str, Any]], inproc: dict[int, float]) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.5, 5.6))
+    def batched(r: dict[str, Any]) -> bool:
+        return r.get("wire", "per-uav") == "batched"
+
     for label, pick, style in (("bearing-swarm lockstep, one process per UAV", lambda r: r["k"] == 1, "o-"),
-                               ("bearing-swarm lockstep, composed agents", lambda r: r["k"] > 1, "s-")):
+                               ("bearing-swarm lockstep, composed agents", lambda r: r["k"] > 1 and not batched(r),
+                                "s-"),
+                               ("bearing-swarm lockstep, composed agents, batched wire",
+                                lambda r: r["k"] > 1 and batched(r), "s--")):
         pts = sorted((r["n"], r["rtf"]) for r in rows if r.get("ok") and pick(r))
         if pts:
             ax.plot(*zip(*pts, strict=True), style, label=label)
@@ -135,44 +143,52 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer and shorter runs")
     ap.add_argument("--plot-only", action="store_true", help="redraw the figure from bench/results/scale.json")
-    ap.add_argument("--cases", default=None, metavar="N:K:S,...",
-                    help="only these runs (N UAVs, K per process, S simulated s), replacing those rows "
-                         "of bench/results/scale.json")
+    ap.add_argument("--cases", default=None, metavar="N:K:S[:b],...",
+                    help="only these runs (N UAVs, K per process, S simulated s; b: the batched wire), "
+                         "replacing those rows of bench/results/scale.json")
     a = ap.parse_args()
     if a.plot_only:
         saved = json.loads(RESULTS.read_text())
         plot(saved["rows"], {int(k): v for k, v in saved.get("inproc", {}).items()})
         return 0
     # (N, K, simulated s): one process per UAV up to 51, composed up to 1001
-    cases = [(7, 1, 20), (21, 1, 10), (51, 1, 5), (7, 7, 20), (21, 21, 10), (51, 17, 5), (101, 25, 4),
-             (301, 75, 2), (1001, 250, 1)]
+    cases = [(7, 1, 20, "per-uav"), (21, 1, 10, "per-uav"), (51, 1, 5, "per-uav"), (7, 7, 20, "per-uav"),
+             (21, 21, 10, "per-uav"), (51, 17, 5, "per-uav"), (101, 25, 4, "per-uav"), (301, 75, 2, "per-uav"),
+             (1001, 250, 1, "per-uav")]
     if a.quick:
-        cases = [(7, 1, 5), (7, 7, 5), (51, 17, 2)]
+        cases = [(7, 1, 5, "per-uav"), (7, 7, 5, "per-uav"), (51, 17, 2, "per-uav")]
     keep: list[dict[str, Any]] = []
     if a.cases:
-        cases = [tuple(int(float(x)) for x in c.split(":")) for c in a.cases.split(",")]  # type: ignore[misc]
+        cases = []
+        for c in a.cases.split(","):
+            parts = c.split(":")
+            cases.append((int(parts[0]), int(parts[1]), int(float(parts[2])),
+                          "batched" if "b" in parts[3:] else "per-uav"))
         if RESULTS.exists():
-            redo = {(n, k) for n, k, _ in cases}
-            keep = [r for r in json.loads(RESULTS.read_text())["rows"] if (r["n"], r["k"]) not in redo]
+            redo = {(n, k, w) for n, k, _, w in cases}
+            keep = [r for r in json.loads(RESULTS.read_text())["rows"]
+                    if (r["n"], r["k"], r.get("wire", "per-uav")) not in redo]
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as d:
-        for n, k, dur in cases:
-            print(f"N={n} K={k} ...", flush=True)
-            rows.append(one(Path(d), n, k, dur))
+        for n, k, dur, wire in cases:
+            print(f"N={n} K={k} {wire} ...", flush=True)
+            rows.append(one(Path(d), n, k, dur, wire))
             print(rows[-1], flush=True)
-    rows = sorted(keep + rows, key=lambda r: (r["k"] > 1, r["n"]))
+    rows = sorted(keep + rows, key=lambda r: (r["k"] > 1, r.get("wire", "per-uav"), r["n"]))
     inproc = {n: inproc_rtf(n, dur) for n, dur in sorted({(r["n"], r.get("duration_s", 1)) for r in rows})}
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "rows": rows,
                                    "inproc": inproc}, indent=1) + "\n")
     plot(rows, inproc)
-    print("\n| UAVs | per process | processes | real time factor | start-up | shut-down | reports | left behind |")
-    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("\n| UAVs | per process | wire | processes | real time factor | start-up | shut-down | reports | "
+          "left behind |")
+    print("| ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
+        w = r.get("wire", "per-uav")
         if not r.get("ok"):
-            print(f"| {r['n']} | {r['k']} | - | failed | | | | |")
+            print(f"| {r['n']} | {r['k']} | {w} | - | failed | | | | |")
             continue
-        print(f"| {r['n']} | {r['k']} | {r['processes']} | {r['rtf']:.2f}x | {r['startup_s']} s | "
+        print(f"| {r['n']} | {r['k']} | {w} | {r['processes']} | {r['rtf']:.2f}x | {r['startup_s']} s | "
               f"{r['shutdown_s']} s | {r['reports']} | {r['left_behind']} |")
     print(f"\nwritten: {RESULTS.relative_to(ROOT)}, {FIGURE.relative_to(ROOT)}")
     return 0

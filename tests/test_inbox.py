@@ -119,3 +119,17 @@ def test_polled_rings_are_one_exact_key_and_go_with_their_scope(router: str) -> 
         assert got == [b"one"]
 
     with_mesh(router, body)
+
+
+def test_a_publishers_matching_flag_follows_its_subscribers(router: str) -> None:
+    """Mesh.matching: off with no subscriber, on once one in another session matches, off
+    again when it goes (what a realtime agent reads before encoding a state)."""
+    async def body(mesh: Mesh, s: Any) -> None:
+        m = mesh.matching(mesh.publisher(STATE, reliable=False))
+        assert not m.on
+        sub = s.declare_subscriber("inboxtest/*/state", lambda _: None)
+        await until(lambda: m.on, "the flag on")
+        sub.undeclare()
+        await until(lambda: not m.on, "the flag off")
+
+    with_mesh(router, body)

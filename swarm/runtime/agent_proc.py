@@ -24,7 +24,7 @@ from swarm.runtime.agent_node import AgentNode, GroupCore, Outputs, node_from_co
 from swarm.runtime.lifecycle import die_with_parent, parent_alive, until_signal
 from swarm.wire import codec
 from swarm.wire.keys import Key
-from swarm.wire.transport import DEFAULT_LEASE_MS, Keys, Mesh, get_replies
+from swarm.wire.transport import DEFAULT_LEASE_MS, Keys, Matching, Mesh, get_replies
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +35,9 @@ CPU_MARK_EVERY = 50
 # realtime composed agents step as one batch on the process's one timer (0: each agent on
 # its own timer, as before; for measurements: bench/bench_compose.py ``:e`` cases)
 GROUP_TIMER = os.environ.get("SWARM_GROUP_TIMER", "1") != "0"
+# 1: a realtime agent encodes and puts every state, also one no subscriber matches (before;
+# for measurements: bench/bench_compose.py ``:u`` cases)
+PUT_UNMATCHED = os.environ.get("SWARM_PUT_UNMATCHED", "0") == "1"
 
 
 # ------------------------------------------------------------------ the asyncio shell
@@ -81,6 +84,7 @@ class AgentShell:
         self._pose_rx = 0.0  # loop time at which the newest pose arrived
         self.local_followers: list[AgentShell] = []  # agents of this process listening to this UAV
         self.handover: Handover | None = None  # the process's hand-over of states to them
+        self._state_matched: Matching | None = None  # realtime: does a subscriber match the state?
         self._step_s: list[float] = []
         self.deadline_misses = 0
         self._first_step: tuple[float, float] | None = None  # (perf_counter, process CPU)
@@ -302,10 +306,12 @@ class AgentShell:
             self.group.put_cmd(self, out.cmd)
 
     def _publish_state(self, state: StateMsg) -> None:
-        """Put the state, stamped with the wall clock, and hand it to the followers flown by
-        this process (zenoh drops a put no subscriber matches)."""
+        """Put the state, stamped with the wall clock (realtime: only while a subscriber
+        matches it), and hand it to the followers flown by this process."""
         state = state.stamped(time.time_ns())
-        self._pub_state.put(codec.encode(state))
+        matched = self._state_matched
+        if matched is None or matched.on:
+            self._pub_state.put(codec.encode(state))
         if self.local_followers:  # after this handler: as a sample from the router would
             assert self.handover is not None
             self.handover.post(self.local_followers, state)
@@ -402,6 +408,9 @@ class AgentShell:
             # lockstep: nothing may be lost; realtime: the newest command and state win
             self._pub_cmd = None if batched else mesh.publisher(keys.cmd(opts.uav), reliable=node.lockstep)
             self._pub_state = mesh.publisher(keys.state(opts.uav), reliable=node.lockstep)
+            # realtime: a state no subscriber matches is not encoded (its followers may all be
+            # in this process); lockstep puts each one (zenoh drops it if none matches)
+            self._state_matched = None if node.lockstep or PUT_UNMATCHED else mesh.matching(self._pub_state)
             self._pub_report = mesh.publisher(keys.report(opts.uav), reliable=True)
             self.node = node
             if self.composer is not None:  # the last agent of the process makes the group

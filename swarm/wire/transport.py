@@ -537,6 +537,16 @@ class Mesh:
         self._entities.append(pub)
         return pub
 
+    def matching(self, pub: zenoh.Publisher) -> Matching:
+        """Whether any subscriber matches ``pub`` now, kept by zenoh's matching listener
+        (read for free; :attr:`zenoh.Publisher.matching_status` costs a walk of the
+        session's routes each call)."""
+        m = Matching()
+        listener = pub.declare_matching_listener(m.changed)
+        m.on = pub.matching_status.matching  # after the listener: a change between is not missed
+        self._entities.append(listener)
+        return m
+
     def subscribe(self, key: str, handler: Callable[[str, bytes], None], *,
                   remote_only: bool = False, every: bool = False,
                   wake: bool | Callable[[str], bool] = True) -> zenoh.Subscriber:
@@ -618,6 +628,17 @@ class Mesh:
             self.session.close()
         except Exception:
             log.debug("session close failed", exc_info=True)
+
+
+class Matching:
+    """A publisher's matching status (:meth:`Mesh.matching`): ``on`` while a subscriber
+    matches it (set in zenoh's thread, on each change)."""
+
+    def __init__(self) -> None:
+        self.on = False
+
+    def changed(self, status: zenoh.MatchingStatus) -> None:
+        self.on = bool(status.matching)
 
 
 class MeshScope(Mesh):
