@@ -112,14 +112,14 @@ def plot(rows: list[dict[str, Any]], inproc: dict[int, float]) -> None:
     def batched(r: dict[str, Any]) -> bool:
         return r.get("wire", "per-uav") == "batched"
 
-    for label, pick, style in (("bearing-swarm lockstep, one process per UAV", lambda r: r["k"] == 1, "o-"),
-                               ("bearing-swarm lockstep, composed agents", lambda r: r["k"] > 1 and not batched(r),
-                                "s-"),
-                               ("bearing-swarm lockstep, composed agents, batched wire",
-                                lambda r: r["k"] > 1 and batched(r), "s--")):
+    for label, pick, style, colour in (
+            ("bearing-swarm lockstep, one process per UAV", lambda r: r["k"] == 1, "o-", "tab:blue"),
+            ("bearing-swarm lockstep, composed agents", lambda r: r["k"] > 1 and not batched(r), "s-", "tab:orange"),
+            ("bearing-swarm lockstep, composed agents, batched wire", lambda r: r["k"] > 1 and batched(r), "s--",
+             "tab:purple")):
         pts = sorted((r["n"], r["rtf"]) for r in rows if r.get("ok") and pick(r))
         if pts:
-            ax.plot(*zip(*pts, strict=True), style, label=label)
+            ax.plot(*zip(*pts, strict=True), style, color=colour, label=label)
     if inproc:
         ax.plot(*zip(*sorted(inproc.items()), strict=True), "d-", color="tab:green",
                 label="bearing-swarm in-process engine (one process, no wire)")

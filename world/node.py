@@ -392,9 +392,11 @@ class WorldNode:
             cut = np.searchsorted(ni, np.arange(len(self.ids) + 1))
         # the rows whose sensed set differs from the one last sent: only those are read
         sent = self._sent_sensed
-        if sent is None or sent.shape != sensed.shape:
+        if sent is None or sent.shape != sensed.shape:  # the first tick: every row is read
             sent = self._sent_sensed = np.zeros_like(sensed)
-        moved = (sensed != sent).any(axis=1).tolist() if sensed.shape[1] else [False] * len(self.ids)
+            moved = [True] * len(self.ids)
+        else:
+            moved = (sensed != sent).any(axis=1).tolist()
         pl, psil, live = p.tolist(), psi.tolist(), alive.tolist()
         for i, uid in enumerate(self.ids):
             if not live[i] or (only is not None and uid not in only):

@@ -541,10 +541,9 @@ class Mesh:
         """Whether any subscriber matches ``pub`` now, kept by zenoh's matching listener
         (read for free; :attr:`zenoh.Publisher.matching_status` costs a walk of the
         session's routes each call)."""
-        m = Matching()
-        listener = pub.declare_matching_listener(m.changed)
-        m.on = pub.matching_status.matching  # after the listener: a change between is not missed
-        self._entities.append(listener)
+        m = Matching(pub)
+        self._entities.append(pub.declare_matching_listener(m.changed))
+        m.changed()  # after the listener: a change between is not missed
         return m
 
     def subscribe(self, key: str, handler: Callable[[str, bytes], None], *,
@@ -632,13 +631,15 @@ class Mesh:
 
 class Matching:
     """A publisher's matching status (:meth:`Mesh.matching`): ``on`` while a subscriber
-    matches it (set in zenoh's thread, on each change)."""
+    matches it, read again from the publisher at each change zenoh's thread notifies (so a
+    late notification cannot leave a stale value)."""
 
-    def __init__(self) -> None:
+    def __init__(self, pub: zenoh.Publisher) -> None:
+        self._pub = pub
         self.on = False
 
-    def changed(self, status: zenoh.MatchingStatus) -> None:
-        self.on = bool(status.matching)
+    def changed(self, _status: zenoh.MatchingStatus | None = None) -> None:
+        self.on = bool(self._pub.matching_status.matching)
 
 
 class MeshScope(Mesh):
