@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from swarm.cli import main
@@ -154,23 +154,33 @@ def sampled_extent(v: np.ndarray, origin: np.ndarray, psi: float, xl: float, xh:
 @settings(max_examples=80, deadline=None)
 @given(v=polygons, ox=coords, oy=coords, psi=st.floats(-math.pi, math.pi),
        xl=st.floats(-15.0, 5.0), width=st.floats(1.0, 20.0))
+# an edge on the strip's boundary to within 1e-81 m (found by hypothesis in CI): it may count
+# as in or out, both are right to well under a nanometre
+@example(v=[[-1.0, 0.0], [0.0, -1.0], [0.0, 0.0]], ox=0.0, oy=0.0, psi=7.909930091745531e-82, xl=0.0,
+         width=1.0)
 def test_polygon_extent_matches_sampling(v: list[list[float]], ox: float, oy: float, psi: float,
                                          xl: float, width: float) -> None:
+    """The lateral extent of a polygon's part inside the strip x in [xl, xh] lies between
+    the sampled extents of the strip narrowed and widened by 1 nm (a boundary point may go
+    either way), up to the sampling step."""
     xh = xl + width
     obs = ObstacleSet.from_dicts([poly(v)])
     g = ObstacleGeometry(obs)
     origin = np.array([[ox, oy]])
     c, s = np.array([math.cos(psi)]), np.array([math.sin(psi)])
     lo, hi = _rect_extent(g.r_x, g.r_y, origin, c, s, -s, c, np.array([[[xl]], [[xh]]]), g.nv)
-    want_lo, want_hi = sampled_extent(np.array(obs.outline(0)), origin[0], psi, xl, xh)
+    outline = np.array(obs.outline(0))
+    in_lo, in_hi = sampled_extent(outline, origin[0], psi, xl + 1e-9, xh - 1e-9)  # surely inside
+    out_lo, out_hi = sampled_extent(outline, origin[0], psi, xl - 1e-9, xh + 1e-9)  # at most this
     tol = 2 * 60.0 / 4000  # twice the sampling step along the longest possible edge
-    if not math.isfinite(want_lo):  # no sample inside: the strip misses it, or all but a sliver
-        q = np.array(obs.outline(0)) - origin[0]
+    if not math.isfinite(out_lo):  # no sample inside: the strip misses it, or all but a sliver
+        q = outline - origin[0]
         x = math.cos(psi) * q[:, 0] + math.sin(psi) * q[:, 1]
         assert not math.isfinite(lo[0, 0]) or min(xh, x.max()) - max(xl, x.min()) < tol
         return
-    assert lo[0, 0] <= want_lo + 1e-9 and lo[0, 0] >= want_lo - tol
-    assert hi[0, 0] >= want_hi - 1e-9 and hi[0, 0] <= want_hi + tol
+    assert lo[0, 0] >= out_lo - tol and hi[0, 0] <= out_hi + tol
+    if math.isfinite(in_lo):
+        assert lo[0, 0] <= in_lo + 1e-9 and hi[0, 0] >= in_hi - 1e-9
 
 
 def test_polygon_y_obs_same_in_arrays_and_floats() -> None:
