@@ -410,7 +410,7 @@ class WorldNode:
             else:
                 seen = last
             if seen != last or only is not None:
-                if seen != self._last_obs[i]:
+                if seen != last:
                     self._last_obs[i] = seen
                     self._obs_seq[i] = k
                     self._obs_t[i] = t

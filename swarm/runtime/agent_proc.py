@@ -351,9 +351,12 @@ class AgentShell:
             return
         c0 = time.perf_counter()
         assert self.mesh is not None
-        self.mesh.poll()  # the inputs that came since the last period (they do not wake it)
+        # the inputs that came since the last period (they do not wake it), and the
+        # process's own (a composed process's tick, the batched wire's poses): one pass
         if self.group is not None:
-            self.group.mesh.poll()  # the process's own: a composed process's tick, the batched wire's poses
+            self.group.mesh.poll(self.mesh)
+        else:
+            self.mesh.poll()
         if self.node is None or self.finished.is_set():
             return
         out = node.step_realtime(self._sim_now())

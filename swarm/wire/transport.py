@@ -541,9 +541,9 @@ class Mesh:
         """Whether any subscriber matches ``pub`` now, kept by zenoh's matching listener
         (read for free; :attr:`zenoh.Publisher.matching_status` costs a walk of the
         session's routes each call)."""
-        m = Matching(pub)
+        m = Matching()
         self._entities.append(pub.declare_matching_listener(m.changed))
-        m.changed()  # after the listener: a change between is not missed
+        m.on = pub.matching_status.matching  # after the listener: a later change is not missed
         return m
 
     def subscribe(self, key: str, handler: Callable[[str, bytes], None], *,
@@ -631,15 +631,14 @@ class Mesh:
 
 class Matching:
     """A publisher's matching status (:meth:`Mesh.matching`): ``on`` while a subscriber
-    matches it, read again from the publisher at each change zenoh's thread notifies (so a
-    late notification cannot leave a stale value)."""
+    matches it, as zenoh's thread notifies each change (the callback calls no zenoh, as
+    every callback here; zenoh notifies in the order of the changes)."""
 
-    def __init__(self, pub: zenoh.Publisher) -> None:
-        self._pub = pub
+    def __init__(self) -> None:
         self.on = False
 
-    def changed(self, _status: zenoh.MatchingStatus | None = None) -> None:
-        self.on = bool(self._pub.matching_status.matching)
+    def changed(self, status: zenoh.MatchingStatus) -> None:
+        self.on = bool(status.matching)
 
 
 class MeshScope(Mesh):
