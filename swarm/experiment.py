@@ -52,7 +52,7 @@ from swarm.core.enums import ENGINES, Engine
 from swarm.core.errors import ConfigError, SwarmError
 from swarm.core.formation import read_toml
 from swarm.engines.multirun import DEFAULT_BATCH
-from swarm.output.results import summarize, write_results
+from swarm.output.results import replacing, summarize, write_results
 from swarm.output.rundir import probe_dir
 from swarm.run import run
 from swarm.runtime.lifecycle import PARENT_ENV, die_with_parent
@@ -270,9 +270,8 @@ def _child_main() -> None:
 
 
 def _store(path: Path, result: dict[str, Any]) -> None:
-    tmp = path.with_suffix(f".tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(result, sort_keys=True))
-    os.replace(tmp, path)
+    with replacing(path, path.with_suffix(f".tmp-{os.getpid()}")) as tmp:
+        tmp.write_text(json.dumps(result, sort_keys=True))
 
 
 def _init_worker() -> None:

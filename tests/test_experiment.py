@@ -6,12 +6,14 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from swarm.core.errors import ConfigError
 from swarm.experiment import load_experiment, run_experiment
+from swarm.output.results import replacing
 
 MINI = """
 name = "mini"
@@ -137,3 +139,17 @@ formation = ["v:5"]
                                     jobs=2, progress=False, figures=False))
     per_layer = [np.median([float(r[f"max_deviation_layer{L}_m"]) for r in rows]) for L in range(1, 6)]
     assert all(a < b for a, b in zip(per_layer, per_layer[1:], strict=False)), per_layer
+
+
+def test_an_interrupted_write_leaves_the_old_file_and_no_temporary(tmp_path: Path) -> None:
+    """A stored run and results.csv are written whole or not at all: a Ctrl-C while the
+    temporary is written leaves the file as it was and removes the temporary (one was seen
+    left beside the runs when the Ctrl-C of a sweep came between the write and the rename)."""
+    path, tmp = tmp_path / "run.json", tmp_path / "run.tmp-1"
+    with replacing(path, tmp) as t:
+        t.write_text("old")
+    assert path.read_text() == "old" and not tmp.exists()
+    with pytest.raises(KeyboardInterrupt), replacing(path, tmp) as t:
+        t.write_text("half")
+        raise KeyboardInterrupt
+    assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["run.json"]

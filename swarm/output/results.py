@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import csv
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +56,19 @@ def layer_columns(row: dict[str, Any], metric: str) -> dict[int, str]:
     return dict(sorted(out.items()))
 
 
+@contextmanager
+def replacing(path: Path, tmp: Path) -> Iterator[Path]:
+    """Write ``path`` whole or not at all: the caller writes ``tmp``, which then replaces
+    ``path``; if writing raises (a Ctrl-C among others), ``tmp`` is removed, not left
+    half-written beside the results."""
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def write_results(path: Path, rows: list[dict[str, Any]], grid_keys: list[str]) -> Path:
     layer_cols: list[str] = []
     for m in LAYER_METRICS:
@@ -63,11 +78,9 @@ def write_results(path: Path, rows: list[dict[str, Any]], grid_keys: list[str]) 
         layer_cols += [found[L] for L in sorted(found)]
     cols = ["run_id", "scenario", "seed", "engine", "verdict", *grid_keys, *RESULT_METRICS, *layer_cols,
             "verdict_reasons"]
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as fh:
+    with replacing(path, path.with_suffix(".csv.tmp")) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in cols})
-    os.replace(tmp, path)
     return path
