@@ -84,6 +84,9 @@ def _pair(doc: dict[str, Any]) -> str:
     return f" (UAVs {p[0]} and {p[1]} at {t:.2f} s)" if p and t is not None else ""
 
 
+SUMMARY_ROWS = 20  # a run's summary lists at most this many UAVs (all of them: metrics.json)
+
+
 def print_summary(doc: dict[str, Any], out: Path) -> None:
     conv = doc.get("convergence_time_s")
     flags = "" if doc.get("maintenance", True) else ", maintenance off"
@@ -94,22 +97,38 @@ def print_summary(doc: dict[str, Any], out: Path) -> None:
           f"{doc.get('obstacle_collisions', 0)} with obstacles), min inter-UAV distance "
           f"{doc['min_interagent_distance_m']:.2f} m{_pair(doc)}")
     d_safe = doc.get("d_safe_m")
+    uavs = list(doc["uav"].items())
+    shown = uavs
+    if len(uavs) > SUMMARY_ROWS:  # a large formation: its worst UAVs, in formation order
+        def worst(i: int) -> tuple[float, float, float]:
+            u = uavs[i][1]
+            return (-(u.get("below_d_safe_s") or 0.0), -(u["max_deviation_m"] or 0.0),
+                    -(u["final_deviation_m"] or 0.0))
+
+        rank = sorted(range(len(uavs)), key=worst)
+        shown = [uavs[i] for i in sorted(rank[:SUMMARY_ROWS])]
+        print(f"the {SUMMARY_ROWS} of {len(uavs)} UAVs longest within d_safe, then deviating most "
+              f"(every UAV: metrics.json, 'uav')")
     print(f"{'uav':>4} {'leaders':>8} {'layer':>5} {'max dev m':>9} {'final m':>8} {'clear m':>8} "
           f"{'avoid':>6} {'maint':>6}")
     close: list[str] = []
-    for uid, u in doc["uav"].items():
-        def f(v: float | None) -> str:
-            return f"{v:.2f}" if v is not None else "-"
+
+    def f(v: float | None) -> str:
+        return f"{v:.2f}" if v is not None else "-"
+
+    for uid, u in uavs:
         below = u.get("below_d_safe_s") or 0.0
-        mark = " <" if below > 0 else ""
         if below > 0:
             close.append(f"UAV {uid} {below:.2f} s (closest {f(u['min_clearance_m'])} m)")
+    for uid, u in shown:
+        mark = " <" if (u.get("below_d_safe_s") or 0.0) > 0 else ""
         print(f"{uid:>4} {','.join(map(str, u['leaders'])) or '-':>8} {u['layer']:>5} "
               f"{f(u['max_deviation_m']):>9} {f(u['final_deviation_m']):>8} {f(u['min_clearance_m']):>8}"
               f"{mark:<2}{len(u['avoidance_intervals']):>4} {len(u['maintenance_intervals']):>6}")
     if close:
         lim = f" {d_safe:g} m" if d_safe is not None else ""
-        print(f"< closer to an obstacle than d_safe{lim}: " + "; ".join(close))
+        more = f"; and {len(close) - SUMMARY_ROWS} more" if len(close) > SUMMARY_ROWS else ""
+        print(f"< closer to an obstacle than d_safe{lim}: " + "; ".join(close[:SUMMARY_ROWS]) + more)
     if doc.get("lost"):
         print(f"lost: {doc['lost']}")
     rej = doc.get("rejected_messages") or {}

@@ -212,3 +212,31 @@ def test_out_exists_refused(tmp_path, capsys):
     code, _, err = run_cli(["run", "v-straight", "--out", str(out)], capsys)
     assert code == 2 and "already exists" in err
     assert (out / "keep.txt").read_text() == "mine"
+
+
+def test_summary_of_a_large_formation_lists_its_worst_uavs(capsys: pytest.CaptureFixture[str], tmp_path) -> None:
+    """Beyond SUMMARY_ROWS UAVs the summary lists those longest within d_safe, then those
+    deviating most, in formation order (every UAV stays in metrics.json); the d_safe line
+    counts every UAV within it."""
+    from swarm.cli import SUMMARY_ROWS, print_summary
+
+    n = SUMMARY_ROWS + 30
+
+    def uav(i: int) -> dict[str, object]:
+        return {"leaders": [i - 1] if i > 1 else [], "layer": i - 1, "max_deviation_m": float(i % 7),
+                "final_deviation_m": 0.1, "min_clearance_m": 9.0, "below_d_safe_s": 0.5 if i in (3, 44) else 0.0,
+                "avoidance_intervals": [], "maintenance_intervals": []}
+
+    doc = {"scenario": "v-straight", "engine": "inproc", "seed": 1, "convergence_time_s": None,
+           "collisions": 0, "min_interagent_distance_m": 5.0, "d_safe_m": 3.0,
+           "uav": {str(i): uav(i) for i in range(1, n + 1)}}
+    print_summary(doc, tmp_path)
+    lines = capsys.readouterr().out.splitlines()
+    rows = [ln.split() for ln in lines if ln[:4].strip().isdigit()]
+    ids = [int(r[0]) for r in rows]
+    assert len(ids) == SUMMARY_ROWS and ids == sorted(ids)
+    assert {3, 44} <= set(ids)  # within d_safe first
+    # then the largest deviations: 7 UAVs at 6 m, 7 at 5 m, 4 of the 7 at 4 m
+    assert sorted(float(r[3]) for r in rows if int(r[0]) not in (3, 44)) == [4.0] * 4 + [5.0] * 7 + [6.0] * 7
+    assert f"the {SUMMARY_ROWS} of {n} UAVs" in lines[1]
+    assert any(ln.startswith("< closer") and "UAV 3 " in ln and "UAV 44 " in ln for ln in lines)

@@ -240,3 +240,37 @@ def test_step_rows_are_the_values_float_and_int_give() -> None:
         assert rows.target[r] == [float(out.target[r, 0]), float(out.target[r, 1])]
         assert rows.safety is not None and type(rows.safety[r]) is int and rows.safety[r] == int(out.safety[r])
     assert StepRows.of(StepOutput(out.cmd, out.mode, out.a_m, out.target, out.dy_cmd)).safety is None
+
+
+def test_a_process_resolves_the_worlds_config_once_for_its_agents() -> None:
+    """ConfigMemo: the agents of one process get the same config reply; it is decoded and
+    resolved once and their nodes share its scenario; another reply is resolved again, and
+    a bad one raises DecodeError naming the field and is not held."""
+    from swarm.core.errors import DecodeError
+    from swarm.core.messages import RunConfig
+    from swarm.runtime.agent_node import node_from_config
+    from swarm.runtime.agent_proc import ConfigMemo
+    from swarm.wire import codec
+
+    s = load_scenario("hex-straight")
+    f = s.flight_formation
+    cfg = RunConfig("r1", "lockstep", s.to_toml_dict(), s.source, f.to_toml_dict(), tuple(f.ids))
+    payload = codec.encode(cfg)
+    memo = ConfigMemo()
+    nodes = []
+    for uav in f.ids:
+        got, scen = memo.resolve(bytes(payload))  # each agent's own reply: equal bytes
+        nodes.append(node_from_config(got, uav, scen))
+    assert memo.resolved == 1 and got == cfg
+    assert all(n.s is nodes[0].s for n in nodes)
+    alone = node_from_config(cfg, 7)  # resolved on its own: the same agent
+    assert (alone.uav, alone.leaders, alone.f.ids) == (nodes[-1].uav, nodes[-1].leaders, nodes[-1].f.ids)
+    other = codec.encode(RunConfig("r2", "lockstep", s.to_toml_dict(), s.source, f.to_toml_dict(),
+                                   tuple(f.ids)))
+    assert memo.resolve(other)[1] is not nodes[0].s and memo.resolved == 2
+    bad = codec.encode(RunConfig("r3", "lockstep", s.to_toml_dict(), s.source, f.to_toml_dict(), (1, 2)))
+    with pytest.raises(DecodeError, match="ids"):
+        memo.resolve(bad)
+    with pytest.raises(DecodeError, match="ids"):
+        memo.resolve(bad)  # not held: checked again
+    assert memo.resolved == 2

@@ -152,6 +152,9 @@ class AgentNode:
         self.safety = s.safety.enabled  # the safety filter is on: neighbours each tick
         self._neighbors: dict[int, NeighborsMsg] = {}  # by seq (lockstep: tick k's is used)
         self.tick: TickMsg | None = None
+        self._lost: frozenset[int] = frozenset()  # the tick's lost list
+        self._leaders_of: Links | None = None  # the links :attr:`leaders` was read from
+        self._leaders: tuple[int, ...] = ()
         self.rx_seq = dict.fromkeys(self.listen, -1)  # newest seq received (before the link)
         # lockstep: the recent seqs received of each leader (a hole in them is a state the
         # transport lost, e.g. in a router that died: waited for, the world asks again)
@@ -187,7 +190,7 @@ class AgentNode:
 
     @property
     def lost(self) -> frozenset[int]:
-        return frozenset(self.tick.lost) if self.tick is not None else frozenset()
+        return self._lost
 
     @property
     def rejoining(self) -> frozenset[int]:
@@ -197,8 +200,11 @@ class AgentNode:
     def leaders(self) -> tuple[int, ...]:
         """Ids of the leaders this agent flies by at its next step (sorted): its formation
         leaders, or those of the links of the previous tick's lost and rejoining lists."""
-        ld = self._links_to_fly().leaders[self.index]
-        return tuple(sorted(set(ld)))
+        links = self._links_to_fly()
+        if links is not self._leaders_of:  # asked at every message in lockstep: kept per links
+            self._leaders_of = links
+            self._leaders = tuple(sorted(set(links.leaders[self.index])))
+        return self._leaders
 
     # ---- re-parenting (docs/PROTOCOL.md, "Re-parenting")
     def _links_to_fly(self) -> Links:
@@ -342,9 +348,10 @@ class AgentNode:
         if self.tick is not None and msg.seq < self.tick.seq:
             return False
         if self.tick is not None and msg.seq > self.tick.seq:
-            self.prev_lost = frozenset(self.tick.lost)
+            self.prev_lost = self._lost
             self.prev_rejoining = frozenset(self.tick.rejoining)
         self.tick = msg
+        self._lost = frozenset(msg.lost)
         if self.reparent:
             self._announce()
         return self.lockstep and not msg.done and msg.seq < self.next_seq
@@ -666,8 +673,11 @@ class GroupCore:
 
 
 # ------------------------------------------------------------------ config from the world
-def node_from_config(cfg: RunConfig, uav: int) -> AgentNode:
-    """Build the node from the world's config reply (DecodeError if it is not valid)."""
-    s = resolve_config(cfg)
+def node_from_config(cfg: RunConfig, uav: int, s: Scenario | None = None) -> AgentNode:
+    """Build the node from the world's config reply (DecodeError if it is not valid);
+    ``s``: its scenario if already resolved (:func:`resolve_config`; the agents of a
+    process share it, as the in-process engine's UAVs do)."""
+    if s is None:
+        s = resolve_config(cfg)
     f = s.flight_formation
     return AgentNode(s, f, uav, engine=Engine(cfg.engine), link=make_link(s, f), start_tick=cfg.tick)

@@ -18,11 +18,13 @@ from typing import Any
 
 import numpy as np
 
+from swarm.core.config import Scenario
 from swarm.core.errors import DecodeError, RuntimeFailure, SwarmError
 from swarm.core.messages import AgentReport, CommandBatch, CommandReport, RunConfig, StateMsg
 from swarm.runtime.agent_node import AgentNode, GroupCore, Outputs, node_from_config
 from swarm.runtime.lifecycle import die_with_parent, parent_alive, until_signal
 from swarm.wire import codec
+from swarm.wire.codec import resolve_config
 from swarm.wire.keys import Key
 from swarm.wire.transport import DEFAULT_LEASE_MS, Keys, Matching, Mesh, get_replies
 
@@ -32,6 +34,9 @@ REPORT_LINGER_S = 10.0  # after its report, an agent waits at most this long for
 # control steps between two readings of the process's CPU clock for the report (one reading
 # costs up to ~170 us beside zenoh's running threads: 0.8 % of a core at 50 Hz, each step)
 CPU_MARK_EVERY = 50
+# a process keeps the config replies it resolved for its agents, at most this many (one
+# normally; another world's, a second one)
+CONFIGS_HELD = 4
 # realtime composed agents step as one batch on the process's one timer (0: each agent on
 # its own timer, as before; for measurements: bench/bench_compose.py ``:e`` cases)
 GROUP_TIMER = os.environ.get("SWARM_GROUP_TIMER", "1") != "0"
@@ -66,6 +71,7 @@ class AgentShell:
         self.group: GroupWire | None = None
         self.composer: Composer | None = None
         self.peers: dict[int, AgentShell] = {}
+        self.configs = ConfigMemo()  # the process's (:func:`_amain`)
         self.keys = Keys(opts.run)
         self.node: AgentNode | None = None
         self.mesh: Mesh | None = None
@@ -499,8 +505,8 @@ class AgentShell:
                                               min(2.0, left))
             for p, replier in replies:
                 try:
-                    cfg = codec.decode("config", p)
-                    node = node_from_config(cfg, self.opts.uav)
+                    cfg, s = self.configs.resolve(p)
+                    node = node_from_config(cfg, self.opts.uav, s)
                     self.world_id = replier
                     return node, cfg
                 except DecodeError as e:
@@ -508,6 +514,29 @@ class AgentShell:
                     self._reject(e)
                 except SwarmError as e:
                     raise RuntimeFailure(str(e)) from None
+
+
+class ConfigMemo:
+    """The world's config replies a process has resolved, by their bytes. Its agents get
+    the same reply, which is decoded and validated once, and their nodes share the one
+    scenario (read only), as the in-process engine's UAVs do: at 1001 UAVs a reply costs
+    about 50 ms to resolve, which 251 agents of a process paid each before."""
+
+    def __init__(self) -> None:
+        self._held: dict[bytes, tuple[RunConfig, Scenario]] = {}
+        self.resolved = 0  # replies decoded and resolved (the others were known)
+
+    def resolve(self, payload: bytes) -> tuple[RunConfig, Scenario]:
+        """The config and its scenario (:func:`resolve_config`; DecodeError if not valid)."""
+        known = self._held.get(payload)
+        if known is None:
+            cfg = codec.decode("config", payload)
+            known = cfg, resolve_config(cfg)
+            self.resolved += 1
+            if len(self._held) >= CONFIGS_HELD:
+                self._held.clear()
+            self._held[payload] = known
+        return known
 
 
 class GroupWire:
@@ -831,8 +860,10 @@ async def _amain(group: Sequence[AgentOptions]) -> int:
     wire = GroupWire(by_uav, mesh)
     composer = Composer(by_uav) if len(shells) > 1 else None
     handover = Handover(loop)
+    configs = ConfigMemo()
     for sh in shells:
         sh.group, sh.composer, sh.peers, sh.handover = wire, composer, by_uav, handover
+        sh.configs = configs
 
     def on_error(e: BaseException) -> None:  # a handler raised (of which agent is not known)
         for sh in shells:

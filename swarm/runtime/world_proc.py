@@ -272,9 +272,11 @@ def _wakes_world(key: str) -> bool:
 def write_result(r: RunResult, opts: WorldOptions) -> Path | None:
     if opts.out is None:
         return None
-    from swarm.output.recording import rrd_writer  # rerun: loaded only to write the run
+    writers: list[Any] = []
+    if opts.record:  # rerun: loaded only to write a recording (about 1 s)
+        from swarm.output.recording import rrd_writer
 
-    writers = [rrd_writer()] if opts.record else []
+        writers.append(rrd_writer())
     return write_run_dir(r, opts.out, opts.argv, figures=opts.figures, writers=writers)
 
 
