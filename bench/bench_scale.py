@@ -52,6 +52,13 @@ def _stamp(line: str, day: dt.date) -> float:
     return dt.datetime.combine(day, t).timestamp()
 
 
+def _commit() -> str:
+    """The commit measured (``+`` if the work tree differs from it)."""
+    def git(*a: str) -> str:
+        return subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    return git("rev-parse", "--short", "HEAD") + ("+" if git("status", "--porcelain", "--untracked-files=no") else "")
+
+
 def one(tmp: Path, n: int, k: int, duration: float, wire: str = "per-uav") -> dict[str, Any]:
     out = tmp / f"run-{n}-{k}-{wire}"
     scen = ["hex-straight"] if n == 7 else ["v-straight", "--set", f'formation="v:{(n - 1) // 2}"']
@@ -84,7 +91,8 @@ def one(tmp: Path, n: int, k: int, duration: float, wire: str = "per-uav") -> di
     return {"n": n, "k": k, "wire": wire, "processes": -(-n // k), "duration_s": duration, "ok": True,
             "rtf": round(duration / max(rt["wall_s"], 1e-9), 3), "wall_s": rt["wall_s"],
             "startup_s": round(up - t0, 2) if up else None, "shutdown_s": round(t_exit - last, 2) if last else None,
-            "reports": len(rt["agents"]), "left_behind": len(left), "verdict": m["verdict"]["status"]}
+            "reports": len(rt["agents"]), "left_behind": len(left), "verdict": m["verdict"]["status"],
+            "measured": time.strftime("%Y-%m-%d"), "commit": _commit()}
 
 
 def inproc_rtf(n: int, duration: float) -> float:
@@ -181,15 +189,16 @@ def main() -> int:
                                    "inproc": inproc}, indent=1) + "\n")
     plot(rows, inproc)
     print("\n| UAVs | per process | wire | processes | real time factor | start-up | shut-down | reports | "
-          "left behind |")
-    print("| ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+          "left behind | measured |")
+    print("| ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for r in rows:
         w = r.get("wire", "per-uav")
         if not r.get("ok"):
-            print(f"| {r['n']} | {r['k']} | {w} | - | failed | | | | |")
+            print(f"| {r['n']} | {r['k']} | {w} | - | failed | | | | | |")
             continue
         print(f"| {r['n']} | {r['k']} | {w} | {r['processes']} | {r['rtf']:.2f}x | {r['startup_s']} s | "
-              f"{r['shutdown_s']} s | {r['reports']} | {r['left_behind']} |")
+              f"{r['shutdown_s']} s | {r['reports']} | {r['left_behind']} | "
+              f"{r.get('measured', 'before')} {r.get('commit', '')} |")
     print(f"\nwritten: {RESULTS.relative_to(ROOT)}, {FIGURE.relative_to(ROOT)}")
     return 0
 
