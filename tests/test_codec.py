@@ -260,3 +260,36 @@ def test_tick_carries_the_rejoining_uavs() -> None:
 def test_a_stamped_state_is_the_state_with_its_wall_clock(msg: StateMsg, ns: int) -> None:
     """StateMsg.stamped, the publisher's fast copy, equals dataclasses.replace (every field)."""
     assert msg.stamped(ns) == dataclasses.replace(msg, wall_ns=ns)
+
+
+@settings(max_examples=100, deadline=None)
+@given(msg=states | cmds | poses | ticks | obstacles | reports)
+def test_a_decoded_message_is_the_dataclass_its_init_makes(msg: object) -> None:
+    """The codec fills a decoded message's __dict__ at once (codec._MAKE): the object its
+    __init__ makes (same fields in the same order, equal, same hash) and still frozen."""
+    kind = codec.kind_of(msg)  # type: ignore[arg-type]
+    back = codec.decode(kind, codec.encode(msg), sender=getattr(msg, "uav", None))  # type: ignore[arg-type]
+    made = type(msg)(**vars(back))
+    assert type(back) is type(msg) and list(vars(back)) == list(vars(made))
+    assert back == made and hash(back) == hash(made) and repr(back) == repr(made)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        back.uav = 0  # type: ignore[attr-defined]
+
+
+def test_a_message_class_the_fast_path_cannot_make_gets_its_init() -> None:
+    """A class with a __post_init__ (or other fields than those checked) is made by its
+    __init__, which then runs."""
+    seen: list[int] = []
+
+    @dataclasses.dataclass(frozen=True)
+    class Checked(StateMsg):
+        def __post_init__(self) -> None:
+            seen.append(self.uav)
+
+    codec._KIND_OF[Checked] = "state"
+    try:
+        make = codec._maker(Checked)
+        out = make({f.name: getattr(STATE, f.name) for f in dataclasses.fields(StateMsg)})
+    finally:
+        del codec._KIND_OF[Checked]
+    assert type(out) is Checked and seen == [STATE.uav]

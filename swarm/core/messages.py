@@ -26,9 +26,14 @@ class StateMsg:
     wall_ns: int = 0  # sender's wall clock at publish, ns (latency measurement only)
 
     def stamped(self, wall_ns: int) -> StateMsg:
-        """This state stamped at publish (``dataclasses.replace``, at a third of its cost)."""
-        return StateMsg(self.uav, self.seq, self.t_s, self.x_m, self.y_m, self.psi_rad, self.a_m,
-                        self.mode, self.stale, wall_ns)
+        """This state stamped at publish: ``dataclasses.replace(self, wall_ns=wall_ns)``
+        at a sixth of its cost (its fields copied at once, as unpickling fills them,
+        not set one by one through the frozen ``__setattr__``)."""
+        d = self.__dict__.copy()
+        d["wall_ns"] = wall_ns
+        msg = object.__new__(StateMsg)
+        msg.__dict__.update(d)
+        return msg
 
 
 @dataclass(frozen=True)

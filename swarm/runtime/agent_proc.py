@@ -12,7 +12,7 @@ import logging
 import os
 import resource
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -199,9 +199,10 @@ class AgentShell:
         self.on_message(kind, msg, rx_ns, loop_ns, payload)
 
     def on_message(self, kind: str, msg: Any, rx_ns: int = 0, loop_ns: int = 0,
-                   payload: bytes | None = None) -> None:
+                   payload: bytes | None = None, *, arrived: float | None = None) -> None:
         """A decoded message for this UAV (from its own keys, or an entry of its process's
-        batch); ``payload``: its bytes (a leader's state: the fault layer may corrupt them)."""
+        batch); ``payload``: its bytes (a leader's state: the fault layer may corrupt them);
+        ``arrived``: its :meth:`_arrived` if known (one for a whole batch or hand-over)."""
         node = self.node
         if node is None:
             return
@@ -211,11 +212,11 @@ class AgentShell:
                                     (rx_ns - msg.wall_ns) * 1e-3 if rx_ns else None)
             # realtime: the agent's simulated time when it arrived (the fault layer's
             # delays count from there), not when the control period read it
-            now = msg.t_s if node.lockstep else self._sim_now(self._arrived(rx_ns))
+            now = msg.t_s if node.lockstep else self._sim_now(self._arrived(rx_ns) if arrived is None else arrived)
             node.on_leader_state(msg, payload, now=now)
         elif kind == "pose":
             if node.on_pose(msg):
-                self._pose_rx = self._arrived(rx_ns)
+                self._pose_rx = self._arrived(rx_ns) if arrived is None else arrived
         elif kind == "obstacles":
             node.on_obstacles(msg)
         elif kind == "neighbors":
@@ -260,11 +261,11 @@ class AgentShell:
                                   every=node.lockstep, wake=node.lockstep)
         log.debug("listening to uav %d", lid)
 
-    def _on_local_state(self, state: StateMsg, ns: int) -> None:
-        """A state published by a leader of this process at wall clock ``ns``'s hand-over:
-        what the router would bring (without its bytes: a link that may corrupt them
-        encodes the state itself, :meth:`AgentNode._transmit`)."""
-        self.on_message("state", state, ns, ns, None)
+    def _on_local_state(self, state: StateMsg, ns: int, at: float | None = None) -> None:
+        """A state published by a leader of this process at wall clock ``ns``'s hand-over
+        (at loop time ``at``): what the router would bring (without its bytes: a link that
+        may corrupt them encodes the state itself, :meth:`AgentNode._transmit`)."""
+        self.on_message("state", state, ns, ns, None, arrived=at)
 
     @staticmethod
     def _state_rank(node: AgentNode, lid: int) -> Any:
@@ -595,10 +596,13 @@ class GroupWire:
         except DecodeError as e:
             self._first()._reject(e)
             return
-        for nb in batch.neighbors:  # before the pose: a lockstep agent steps on its pose
-            self.shells[nb.uav].on_message("neighbors", nb, rx_ns, loop_ns)
-        for pose in batch.poses:
-            self.shells[pose.uav].on_message("pose", pose, rx_ns, loop_ns)
+        first = self._first()
+        with first.composer.deferred() if first.composer is not None else contextlib.nullcontext():
+            for nb in batch.neighbors:  # before the pose: a lockstep agent steps on its pose
+                self.shells[nb.uav].on_message("neighbors", nb, rx_ns, loop_ns)
+            arrived = first._arrived(rx_ns)  # the batch's, for each of its poses
+            for pose in batch.poses:
+                self.shells[pose.uav].on_message("pose", pose, rx_ns, loop_ns, arrived=arrived)
 
     def _not_live(self) -> set[int]:
         return {u for u in self.group if not self.shells[u].live}
@@ -655,8 +659,9 @@ class Handover:
     handler and delivered in one event-loop callback after it, in the order published (as
     the router would bring them, after the handler; not one callback per follower)."""
 
-    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+    def __init__(self, loop: asyncio.AbstractEventLoop, composer: Composer | None = None) -> None:
         self.loop = loop
+        self.composer = composer
         self._queue: list[tuple[list[AgentShell], StateMsg]] = []
 
     def post(self, followers: list[AgentShell], state: StateMsg) -> None:
@@ -666,10 +671,11 @@ class Handover:
 
     def _deliver(self) -> None:
         queue, self._queue = self._queue, []
-        ns = time.time_ns()
-        for followers, state in queue:
-            for f in followers:
-                f._on_local_state(state, ns)
+        ns, at = time.time_ns(), self.loop.time()
+        with self.composer.deferred() if self.composer is not None else contextlib.nullcontext():
+            for followers, state in queue:
+                for f in followers:
+                    f._on_local_state(state, ns, at)
 
 
 class Composer:
@@ -693,6 +699,7 @@ class Composer:
         self._steps = 0
         self.task: asyncio.Task[None] | None = None
         self._tick_sub = False
+        self._deferred: dict[int, None] | None = None  # members to check at the end of a batch
 
     def listen_tick(self, mesh: Mesh, lockstep: bool) -> None:
         """Subscribe the process (once) to the world's tick, handed to every member that
@@ -713,9 +720,10 @@ class Composer:
             shells[0]._reject(e)
             return
         now = time.time_ns()
-        for sh in shells:
-            if sh.node is not None:
-                sh.on_message("tick", msg, 0, now)
+        with self.deferred():
+            for sh in shells:
+                if sh.node is not None:
+                    sh.on_message("tick", msg, 0, now)
 
     @property
     def realtime_group(self) -> bool:
@@ -792,7 +800,34 @@ class Composer:
 
     def note(self, node: AgentNode) -> None:
         """Lockstep: ``node`` got a message; once every member is ready (and still flies),
-        step them."""
+        step them. Within :meth:`deferred`, the check waits for the end of the batch."""
+        if self._deferred is not None:
+            self._deferred[node.uav] = None
+            return
+        self._check(node)
+
+    @contextlib.contextmanager
+    def deferred(self) -> Iterator[None]:
+        """Messages handed to several members in one callback (the tick, a pose batch, the
+        hand-over of states): each member's readiness is checked once, after the last of
+        them, not after each (a member's step needs all of them anyway; the group steps
+        at most once, at the end)."""
+        if self._deferred is not None or self.core is None:  # nested, or no lockstep group
+            yield
+            return
+        self._deferred = {}
+        try:
+            yield
+        except BaseException:  # a handler raised: nothing more of this batch runs
+            self._deferred = None
+            raise
+        touched, self._deferred = self._deferred, None
+        for uav in touched:  # in the order they got their first message
+            nd = self.shells[uav].node
+            if nd is not None:
+                self._check(nd)
+
+    def _check(self, node: AgentNode) -> None:
         core = self.core
         assert core is not None
         if node.uav in self._ready or not node.lockstep_ready():
@@ -859,7 +894,7 @@ async def _amain(group: Sequence[AgentOptions]) -> int:
     by_uav = {sh.opts.uav: sh for sh in shells}
     wire = GroupWire(by_uav, mesh)
     composer = Composer(by_uav) if len(shells) > 1 else None
-    handover = Handover(loop)
+    handover = Handover(loop, composer)
     configs = ConfigMemo()
     for sh in shells:
         sh.group, sh.composer, sh.peers, sh.handover = wire, composer, by_uav, handover

@@ -17,6 +17,7 @@ wire, so values round-trip bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -224,13 +225,13 @@ def _entries(entry_kind: str) -> Check:
         items = _list(kind, name, v)
         if len(items) > MAX_GROUP:
             raise DecodeError(kind, name, f"more than {MAX_GROUP} entries")
-        cls = _SPECS[entry_kind][0]
+        make = _MAKE[entry_kind]
         allowed = _NAMES[entry_kind] - {"v", "kind"}
         out = []
         for j, e in enumerate(items):
             if type(e) is not dict:
                 raise DecodeError(kind, f"{name}[{j}]", f"must be a map, got {type(e).__name__}")
-            out.append(cls(**_fields(kind, entry_kind, e, allowed, (name, j))))
+            out.append(make(_fields(kind, entry_kind, e, allowed, (name, j))))
         return tuple(out)
     return check
 
@@ -285,6 +286,31 @@ _NAMES = {k: frozenset(n for n, _ in fs) | {"v", "kind"} for k, (_, fs) in _SPEC
 _F_OTHER, _F_FLOAT, _F_UINT, _F_MODE = range(4)
 _INLINE = {_float: _F_FLOAT, _uint: _F_UINT, _mode: _F_MODE}
 _FAST = {k: tuple((n, c, _INLINE.get(c, _F_OTHER)) for n, c in fs) for k, (_, fs) in _SPECS.items()}
+
+
+
+def _maker(cls: type) -> Callable[[dict[str, Any]], Any]:
+    """How a message of ``cls`` is made of its checked fields (a fresh dict of every field,
+    by name). A frozen dataclass's ``__init__`` sets each field through
+    ``object.__setattr__`` (1.5 to 2 us for a command's eleven); the instance's
+    ``__dict__`` is filled at once instead, as unpickling does: the same object, equal,
+    hashed and frozen alike, in a fifth of the time. A class whose fields are not exactly
+    those checked, or that has a ``__post_init__`` or ``__slots__``, gets its ``__init__``."""
+    spec = {n for n, _ in _SPECS[_KIND_OF[cls]][1]}
+    names = {f.name for f in dataclasses.fields(cls)}
+    if (names != spec or hasattr(cls, "__post_init__") or "__slots__" in vars(cls)
+            or not cls.__dataclass_params__.frozen):  # type: ignore[attr-defined]
+        return lambda values: cls(**values)
+    new = object.__new__
+
+    def make(values: dict[str, Any]) -> Any:
+        msg = new(cls)
+        msg.__dict__.update(values)
+        return msg
+    return make
+
+
+_MAKE: dict[str, Callable[[dict[str, Any]], Any]] = {k: _maker(cls) for k, (cls, _) in _SPECS.items()}
 
 # encoders: how each field's value is put on the wire (plain Python types only)
 _ENC: dict[Check, Callable[[Any], Any]] = {
@@ -399,7 +425,7 @@ def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | 
     if sender is not None and values.get("uav", sender) != sender:
         raise DecodeError(kind, "uav",
                           f"sender id {values['uav']} does not match the key's id {sender}")
-    return _SPECS[kind][0](**values)
+    return _MAKE[kind](values)
 
 
 def _fields(kind: str, entry_kind: str, obj: dict[str, Any], allowed: frozenset[str],
