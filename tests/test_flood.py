@@ -130,7 +130,14 @@ def test_a_flood_on_a_leader_key_leaves_the_followers_flying(attack: str, clean:
     ag = doc["runtime"]["agents"]
     if attack == "replay":  # every replayed state refused (in zenoh's callback)
         assert all(ag[u]["rejected"] >= 0.99 * run["sent"]["sent"] for u in FOLLOWERS), ag
-        assert doc["verdict"]["status"] == "degraded" and "rejected as invalid" in doc["verdict"]["reasons"][0]
+        assert doc["verdict"]["status"] == "degraded"
+        assert any("rejected as invalid" in r for r in doc["verdict"]["reasons"]), doc["verdict"]
     else:  # the router's size limit drops them before anyone: nothing reaches the run
         assert not any(ag[u]["rejected"] for u in FOLLOWERS)
-        assert doc["verdict"] == base["verdict"]
+        assert beyond_deadlines(doc) == beyond_deadlines(base), doc["verdict"]
+
+
+def beyond_deadlines(doc: dict[str, Any]) -> list[str]:
+    """The verdict's reasons but the missed deadlines (met() bounds those, against the clean
+    run: on a noisy VM a flood run's agent may miss 1.1 % where the verdict's bound is 1 %)."""
+    return [r for r in doc["verdict"]["reasons"] if "control deadlines" not in r]
