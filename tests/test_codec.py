@@ -8,7 +8,7 @@ import os
 
 import msgpack
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from swarm.core.enums import Mode
@@ -264,6 +264,8 @@ def test_a_stamped_state_is_the_state_with_its_wall_clock(msg: StateMsg, ns: int
 
 @settings(max_examples=100, deadline=None)
 @given(msg=states | cmds | poses | ticks | obstacles | reports)
+@example(msg=ObstaclesMsg(0, 0, 0.0, ({"id": 0, "shape": "circle", "center": [0.0, 0.0], "radius_m": 1.0},)))
+@example(msg=STATE)
 def test_a_decoded_message_is_the_dataclass_its_init_makes(msg: object) -> None:
     """The codec fills a decoded message's __dict__ at once (codec._MAKE): the object its
     __init__ makes (same fields in the same order, equal, same hash) and still frozen."""
@@ -271,7 +273,14 @@ def test_a_decoded_message_is_the_dataclass_its_init_makes(msg: object) -> None:
     back = codec.decode(kind, codec.encode(msg), sender=getattr(msg, "uav", None))  # type: ignore[arg-type]
     made = type(msg)(**vars(back))
     assert type(back) is type(msg) and list(vars(back)) == list(vars(made))
-    assert back == made and hash(back) == hash(made) and repr(back) == repr(made)
+    assert back == made and repr(back) == repr(made)
+    try:
+        h = hash(made)
+    except TypeError:  # a field holds a dict (an obstacle's): neither hashes
+        with pytest.raises(TypeError):
+            hash(back)
+    else:
+        assert hash(back) == h
     with pytest.raises(dataclasses.FrozenInstanceError):
         back.uav = 0  # type: ignore[attr-defined]
 
