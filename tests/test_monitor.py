@@ -599,7 +599,9 @@ def test_monitor_drops_invalid_messages_and_only_listens(no_orphans: None, tmp_p
     want: dict[str, int] = defaultdict(int)
     for _, _, kind in bad:
         want[kind] += 1
-    assert s["received"].get("tick") == K + 1  # every good tick arrived, so did the bad
+    # every good tick arrived, so did the bad (a flake seen twice in CI counted 11 of 41
+    # ticks with every state in: the summary and the monitor's log say more if it recurs)
+    assert s["received"].get("tick") == K + 1, (s, (tmp_path / "monitor.log").read_text()[-3000:])
     assert {k: v for k, v in s["rejected"].items() if v} == dict(want)
     assert s["states_logged"] == K * 7
     assert w.foreign == []  # nothing was published on the run's keys but by the test
