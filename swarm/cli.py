@@ -98,12 +98,12 @@ def print_summary(doc: dict[str, Any], out: Path) -> None:
           f"{doc['min_interagent_distance_m']:.2f} m{_pair(doc)}")
     d_safe = doc.get("d_safe_m")
     uavs = list(doc["uav"].items())
+    below = {uid: u.get("below_d_safe_s") or 0.0 for uid, u in uavs}  # s within d_safe
     shown = uavs
     if len(uavs) > SUMMARY_ROWS:  # a large formation: its worst UAVs, in formation order
         def worst(i: int) -> tuple[float, float, float]:
-            u = uavs[i][1]
-            return (-(u.get("below_d_safe_s") or 0.0), -(u["max_deviation_m"] or 0.0),
-                    -(u["final_deviation_m"] or 0.0))
+            uid, u = uavs[i]
+            return (-below[uid], -(u["max_deviation_m"] or 0.0), -(u["final_deviation_m"] or 0.0))
 
         rank = sorted(range(len(uavs)), key=worst)
         shown = [uavs[i] for i in sorted(rank[:SUMMARY_ROWS])]
@@ -111,17 +111,14 @@ def print_summary(doc: dict[str, Any], out: Path) -> None:
               f"(every UAV: metrics.json, 'uav')")
     print(f"{'uav':>4} {'leaders':>8} {'layer':>5} {'max dev m':>9} {'final m':>8} {'clear m':>8} "
           f"{'avoid':>6} {'maint':>6}")
-    close: list[str] = []
 
     def f(v: float | None) -> str:
         return f"{v:.2f}" if v is not None else "-"
 
-    for uid, u in uavs:
-        below = u.get("below_d_safe_s") or 0.0
-        if below > 0:
-            close.append(f"UAV {uid} {below:.2f} s (closest {f(u['min_clearance_m'])} m)")
+    close = [f"UAV {uid} {below[uid]:.2f} s (closest {f(u['min_clearance_m'])} m)"
+             for uid, u in uavs if below[uid] > 0]
     for uid, u in shown:
-        mark = " <" if (u.get("below_d_safe_s") or 0.0) > 0 else ""
+        mark = " <" if below[uid] > 0 else ""
         print(f"{uid:>4} {','.join(map(str, u['leaders'])) or '-':>8} {u['layer']:>5} "
               f"{f(u['max_deviation_m']):>9} {f(u['final_deviation_m']):>8} {f(u['min_clearance_m']):>8}"
               f"{mark:<2}{len(u['avoidance_intervals']):>4} {len(u['maintenance_intervals']):>6}")

@@ -7,7 +7,20 @@ are simulated seconds; ``seq`` is the world tick the message belongs to.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
+
+_M = TypeVar("_M")
+
+
+def filled(cls: type[_M], values: dict[str, Any]) -> _M:
+    """A message of frozen dataclass ``cls`` whose ``__dict__`` is ``values`` (every field,
+    by name), filled at once as unpickling does, instead of field by field through the
+    frozen ``__setattr__`` as ``__init__`` does (1.5 to 2 us for eleven fields): the same
+    object, equal, hashed and frozen alike. Only for a class without ``__post_init__`` or
+    ``__slots__``, and with every field in ``values`` (the caller's to ensure)."""
+    msg = object.__new__(cls)
+    msg.__dict__.update(values)
+    return msg
 
 
 @dataclass(frozen=True)
@@ -27,13 +40,10 @@ class StateMsg:
 
     def stamped(self, wall_ns: int) -> StateMsg:
         """This state stamped at publish: ``dataclasses.replace(self, wall_ns=wall_ns)``
-        at a sixth of its cost (its fields copied at once, as unpickling fills them,
-        not set one by one through the frozen ``__setattr__``)."""
+        at a sixth of its cost (:func:`filled`)."""
         d = self.__dict__.copy()
         d["wall_ns"] = wall_ns
-        msg = object.__new__(StateMsg)
-        msg.__dict__.update(d)
-        return msg
+        return filled(StateMsg, d)
 
 
 @dataclass(frozen=True)

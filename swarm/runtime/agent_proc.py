@@ -597,7 +597,7 @@ class GroupWire:
             self._first()._reject(e)
             return
         first = self._first()
-        with first.composer.deferred() if first.composer is not None else contextlib.nullcontext():
+        with deferred(first.composer):
             for nb in batch.neighbors:  # before the pose: a lockstep agent steps on its pose
                 self.shells[nb.uav].on_message("neighbors", nb, rx_ns, loop_ns)
             arrived = first._arrived(rx_ns)  # the batch's, for each of its poses
@@ -672,7 +672,7 @@ class Handover:
     def _deliver(self) -> None:
         queue, self._queue = self._queue, []
         ns, at = time.time_ns(), self.loop.time()
-        with self.composer.deferred() if self.composer is not None else contextlib.nullcontext():
+        with deferred(self.composer):
             for followers, state in queue:
                 for f in followers:
                     f._on_local_state(state, ns, at)
@@ -843,6 +843,11 @@ class Composer:
         for nd, out in zip(core.nodes, outs, strict=True):
             self.shells[nd.uav]._publish(out)
         self._mark([self.shells[nd.uav] for nd in core.nodes], time.perf_counter() - t0)
+
+
+def deferred(composer: Composer | None) -> contextlib.AbstractContextManager[None]:
+    """:meth:`Composer.deferred` of a composed process; nothing for an agent of its own."""
+    return composer.deferred() if composer is not None else contextlib.nullcontext()
 
 
 def cpu_mark(step: int) -> tuple[float, float] | None:

@@ -18,6 +18,7 @@ wire, so values round-trip bit for bit.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -39,6 +40,7 @@ from swarm.core.messages import (
     StateMsg,
     TickMsg,
     WorldPose,
+    filled,
 )
 from swarm.core.obstacles import MAX_PATH_POINTS, MAX_VERTICES, path_problem, polygon_problem, velocity_problem
 
@@ -288,26 +290,17 @@ _INLINE = {_float: _F_FLOAT, _uint: _F_UINT, _mode: _F_MODE}
 _FAST = {k: tuple((n, c, _INLINE.get(c, _F_OTHER)) for n, c in fs) for k, (_, fs) in _SPECS.items()}
 
 
-
 def _maker(cls: type) -> Callable[[dict[str, Any]], Any]:
     """How a message of ``cls`` is made of its checked fields (a fresh dict of every field,
-    by name). A frozen dataclass's ``__init__`` sets each field through
-    ``object.__setattr__`` (1.5 to 2 us for a command's eleven); the instance's
-    ``__dict__`` is filled at once instead, as unpickling does: the same object, equal,
-    hashed and frozen alike, in a fifth of the time. A class whose fields are not exactly
-    those checked, or that has a ``__post_init__`` or ``__slots__``, gets its ``__init__``."""
+    by name): :func:`~swarm.core.messages.filled`, in a fifth of ``__init__``'s time. A
+    class whose fields are not exactly those checked, or that has a ``__post_init__`` or
+    ``__slots__``, or is not frozen, gets its ``__init__``."""
     spec = {n for n, _ in _SPECS[_KIND_OF[cls]][1]}
     names = {f.name for f in dataclasses.fields(cls)}
     if (names != spec or hasattr(cls, "__post_init__") or "__slots__" in vars(cls)
             or not cls.__dataclass_params__.frozen):  # type: ignore[attr-defined]
         return lambda values: cls(**values)
-    new = object.__new__
-
-    def make(values: dict[str, Any]) -> Any:
-        msg = new(cls)
-        msg.__dict__.update(values)
-        return msg
-    return make
+    return functools.partial(filled, cls)
 
 
 _MAKE: dict[str, Callable[[dict[str, Any]], Any]] = {k: _maker(cls) for k, (cls, _) in _SPECS.items()}
