@@ -519,8 +519,13 @@ class FakeWorld:
         self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
         self.token = self.session.liveliness().declare_token(self.keys.alive_world)
+        # remote destinations only: its matching status then means another session's
+        # subscriber (the monitor's), not this session's own ``foreign`` one below, which
+        # matched at once, so that the wait for the monitor waited on nothing (a CI flake
+        # lost one to 30 of the first ticks)
         self.pub = self.session.declare_publisher(
-            self.keys.tick, congestion_control=zenoh.CongestionControl.BLOCK)
+            self.keys.tick, congestion_control=zenoh.CongestionControl.BLOCK,
+            allowed_destination=zenoh.Locality.REMOTE)
         # everything under the run's keys that does not come from this session
         self.foreign: list[str] = []
         self.sub = self.session.declare_subscriber(
@@ -599,8 +604,7 @@ def test_monitor_drops_invalid_messages_and_only_listens(no_orphans: None, tmp_p
     want: dict[str, int] = defaultdict(int)
     for _, _, kind in bad:
         want[kind] += 1
-    # every good tick arrived, so did the bad (a flake seen twice in CI counted 11 of 41
-    # ticks with every state in: the summary and the monitor's log say more if it recurs)
+    # every good tick arrived, so did the bad
     assert s["received"].get("tick") == K + 1, (s, (tmp_path / "monitor.log").read_text()[-3000:])
     assert {k: v for k, v in s["rejected"].items() if v} == dict(want)
     assert s["states_logged"] == K * 7
