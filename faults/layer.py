@@ -169,6 +169,18 @@ class FaultLayer:
         message's canonical bytes (those the in-process engine encodes) to flip."""
         return self._link(sender, receiver).params.corrupt > 0.0
 
+    def passes_clean(self, sender: int, receiver: int) -> bool:
+        """Nothing on the link sender -> receiver draws and no partition can cut it: every
+        message passes, one copy, due at once (:meth:`transmit` only counts it)."""
+        return not self._has_partitions and self._link(sender, receiver).params.clean
+
+    def count_clean(self, sender: int, receiver: int) -> None:
+        """What :meth:`transmit` counts of a message over a link that :meth:`passes_clean`,
+        for one handed on without it (a composed process's own followers)."""
+        c = self._link(sender, receiver).counts
+        c["sent"] += 1
+        c["delivered"] += 1
+
     def _link(self, sender: int, receiver: int) -> _Link:
         link = self._links.get((sender, receiver))
         if link is None:

@@ -115,8 +115,10 @@ class FakeBus:
             self.drop_state.discard((uid, state.seq))
             return
         payload = codec.encode(state)
+        core = self.core_of.get(uid)
+        handed = core.nodes if core is not None and core.handed else ()  # as the shell: none to them
         for v in self.followers[uid]:  # every agent that subscribed to uid's states
-            if v in self.nodes and uid in self.nodes[v].listen:
+            if v in self.nodes and uid in self.nodes[v].listen and self.nodes[v] not in handed:
                 msg = codec.decode("state", payload, sender=uid)
                 self.nodes[v].on_leader_state(msg, payload, now=msg.t_s)
         self.world.on_message("state", codec.decode("state", payload, sender=uid), now=self.now)
@@ -395,6 +397,46 @@ def test_composed_agents_stepping_as_one_batch_equal_inprocess_bit_for_bit(name:
     assert bus.cores and all(nd.shared for c in bus.cores for nd in c.nodes)
     w = bus.fly()
     same_as_inprocess(s, w)
+    # without link faults a leader's state goes straight into its followers' rows in the
+    # group (GroupCore._hand_over) at every tick; with them, through each follower's seam
+    faulted = FAULTS[0] in sets
+    assert any(c._intra is not None for c in bus.cores) != faulted
+    assert all(c.handed_steps == (w.sim.n_ticks if c._intra is not None else 0) for c in bus.cores)
+
+
+@pytest.mark.parametrize("reparent", [False, True])
+@pytest.mark.parametrize("fast", [True, False])
+def test_composed_hand_over_through_a_kill_and_restart_equals_inprocess(reparent: bool, fast: bool) -> None:
+    """Composed agents handing their states to their own followers straight into the
+    group's rows stop doing so while a UAV is lost or rejoining (its followers re-parent:
+    each state through the seam) and start again once all are back: bit for bit the
+    in-process run, events and every link's counters (the fault layer of the process
+    fault counts the states handed on), as through the seam at every tick (``fast``
+    False), and with delay compensation of the leaders' states."""
+    s = load_scenario("v-straight", ["duration_s=25.0", f"resilience.reparent={str(reparent).lower()}",
+                                     "faults.process=[{uav=2, kill_at_s=10.0, restart_at_s=15.0}]",
+                                     "faults.compensation=true"])
+    bus = FakeBus(s, 5, groups=((1, 3, 5), (2,), (4,)))
+    core, = (GroupCore(c.nodes, fast=fast) for c in bus.cores)
+    bus.cores, bus.core_of = [core], {nd.uav: core for nd in core.nodes}
+    nodes = dict(bus.nodes)
+    w = bus.fly()
+    assert bus.launcher == [("kill", 2), ("restart", 2)]
+    ref = run_inprocess(s)
+    same_as_inprocess(s, w)
+    assert [e["text"] for e in w.ledger.events] == [e["text"] for e in ref.extra["events"]]
+    mine = w.ledger.extra(s.dt_s, w.sim.n_ticks, faulted=True)
+    def into_others(links: dict[str, Any]) -> dict[str, Any]:  # 2's first process took its own
+        return {k: v for k, v in links.items() if not k.endswith("->2")}
+
+    assert into_others(mine["faults"]["links"]) == into_others(ref.extra["faults"]["links"])
+    assert mine["faults"]["links"]["3->5"]["delivered"] == w.sim.n_ticks
+    if fast:  # not while 2 was away or rejoining, again since
+        assert 0.5 * w.sim.n_ticks < core.handed_steps < w.sim.n_ticks - 250 and core.handed
+        assert all(not nd._got.get(lid) for nd, lid in core._intra.pairs)  # type: ignore[union-attr]
+    else:
+        assert core.handed_steps == 0 and core._intra is None
+    assert bool(nodes[5]._got.get(3)) != fast  # 3's states reached 5 through its seam only if slow
 
 
 def test_a_token_back_within_the_grace_is_an_outage_one_that_stays_away_a_lost_uav() -> None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import random
 from collections import Counter
 from dataclasses import dataclass
@@ -58,6 +59,11 @@ MAX_HELD_OBSTACLE_SETS = 64
 # 1 if the root leads it): every leader one loss can give it; after each re-parenting, to
 # those one more loss can give it (every ancestor would be O(N^2) states through the router)
 LISTEN_DEPTH = 2
+# lockstep: a composed process hands its leaders' states to the followers it also flies
+# straight into their rows of the group's batch (:meth:`GroupCore._hand_over`) while no
+# link has a fault layer and no UAV is lost or rejoining (0: through each follower's seam,
+# as a state from the router; for measurements and the bit-for-bit test of the two paths)
+FAST_HANDOVER = os.environ.get("SWARM_FAST_HANDOVER", "1") != "0"
 
 
 class Link(Protocol):
@@ -67,6 +73,10 @@ class Link(Protocol):
                  payload: bytes | None = None) -> list[Delivery]: ...
 
     def corrupts(self, sender: int, receiver: int) -> bool: ...
+
+    def passes_clean(self, sender: int, receiver: int) -> bool: ...
+
+    def count_clean(self, sender: int, receiver: int) -> None: ...
 
     def counters(self) -> dict[str, dict[str, int]]: ...
 
@@ -80,6 +90,12 @@ class PassThrough:
 
     def corrupts(self, sender: int, receiver: int) -> bool:
         return False
+
+    def passes_clean(self, sender: int, receiver: int) -> bool:
+        return True
+
+    def count_clean(self, sender: int, receiver: int) -> None:
+        pass
 
     def counters(self) -> dict[str, dict[str, int]]:
         return {}
@@ -579,7 +595,7 @@ class GroupCore:
     once: in lockstep when every member is ready, in realtime at each period of the
     process's one timer (:class:`swarm.runtime.agent_proc.Composer`)."""
 
-    def __init__(self, nodes: list[AgentNode]) -> None:
+    def __init__(self, nodes: list[AgentNode], *, fast: bool | None = None) -> None:
         nodes = sorted(nodes, key=lambda nd: nd.index)
         n0 = nodes[0]
         if len({nd.engine for nd in nodes}) != 1:
@@ -591,6 +607,16 @@ class GroupCore:
         self._flown: Links | None = None
         self._obs_key: tuple[int, ...] = ()
         self._obs: tuple[ObstacleSet, np.ndarray | None] = (ObstacleSet.empty(), None)
+        # the members' own outputs of the newest step (poses, headings, its StepOutput)
+        self._last: tuple[np.ndarray, np.ndarray, StepOutput] | None = None
+        fast = FAST_HANDOVER if fast is None else fast
+        intra = IntraLinks.of(self.batch, nodes) if fast and n0.lockstep else None
+        if intra is not None and not all(nd.link.passes_clean(lid, nd.uav) for nd, lid in intra.pairs):
+            intra = None  # a link with faults: each state through its seam
+        self._intra = intra
+        self._count = intra is not None and not all(isinstance(nd.link, PassThrough) for nd, _ in intra.pairs)
+        self.handed = False  # the newest step's states are in their followers' rows already
+        self.handed_steps = 0
 
     def ready(self) -> bool:
         """Lockstep: every member holds what its tick k needs (:meth:`AgentNode.lockstep_ready`)."""
@@ -633,7 +659,8 @@ class GroupCore:
 
     def _step(self, poses: list[WorldPose], now: float, wall_ns: int) -> list[Outputs]:
         b = self.batch
-        b.on_pose(np.array([[p.x_m, p.y_m] for p in poses]), np.array([p.psi_rad for p in poses]))
+        P, psi = np.array([[p.x_m, p.y_m] for p in poses]), np.array([p.psi_rad for p in poses])
+        b.on_pose(P, psi)
         b.on_obstacles(*self._obstacles(poses))
         if self.nodes[0].safety:
             parts = [nd._neighbors_at(p.seq) for nd, p in zip(self.nodes, poses, strict=True)]
@@ -641,6 +668,7 @@ class GroupCore:
                                      np.concatenate([x.p for x in parts]), np.concatenate([x.v for x in parts])))
         out = b.step(now=now)
         rows = StepRows.of(out)
+        self._last = (P, psi, out)
         return [nd._emit(out, rows, p, wall_ns) for nd, p in zip(self.nodes, poses, strict=True)]
 
     def step_lockstep(self, *, wall_ns: int = 0) -> list[Outputs]:
@@ -654,7 +682,49 @@ class GroupCore:
         outs = self._step(poses, now, wall_ns)  # type: ignore[arg-type]
         for nd in self.nodes:
             nd.next_seq += 1
+        self.handed = self._intra is not None and self._plain()
+        if self.handed:
+            self._hand_over(poses)  # type: ignore[arg-type]
         return outs
+
+    def _plain(self) -> bool:
+        """The group flew the formation's own links at this tick and flies them at the next
+        (no UAV lost or rejoining in this tick's lists nor the previous one's): each
+        member's own leaders are those it flies by and their states all pass its seam."""
+        none = self.nodes[0]._links.none
+        if self._flown is not none:
+            return False
+        return all(not (nd._lost or nd.prev_lost or nd.prev_rejoining or nd.tick.rejoining)  # type: ignore[union-attr]
+                   for nd in self.nodes)
+
+    def _hand_over(self, poses: list[WorldPose]) -> None:
+        """Lockstep, :meth:`_plain`, no fault on these links: the states of seq k the members just
+        published go straight into the rows of their followers in this group (what
+        :meth:`AgentNode.on_leader_state` and the next step's feed would write, cell for
+        cell: :meth:`LeaderCache.on_cells`, the newest by seq), not one message each
+        through the seam; each follower notes them as received (its lockstep readiness).
+        Its latency samples are those of leaders in other processes only."""
+        il = self._intra
+        assert il is not None and self._last is not None
+        P, psi, out = self._last
+        q = il.q
+        t = np.array([p.t_s for p in poses])[q]
+        seq = np.array([p.seq for p in poses], dtype=np.int64)[q]
+        b = self.batch
+        b.leaders.on_cells(il.r, il.c, P[q], psi[q], out.a_m[q], t, seq,
+                           compensation=b.params.compensation)
+        k = poses[0].seq
+        count = self._count
+        for nd, lid in il.pairs:
+            rx = nd.rx_seq
+            if rx[lid] < k:
+                rx[lid] = k
+            got = nd._got.get(lid)
+            if got:  # its holes are those of states from the router only
+                got.clear()
+            if count:  # a fault layer without faults on these links still counts them
+                nd.link.count_clean(lid, nd.uav)
+        self.handed_steps += 1
 
     def step_realtime(self, now: float, *, wall_ns: int = 0) -> list[Outputs] | None:
         """One control period of every member at the simulated time ``now`` on the newest
@@ -670,6 +740,32 @@ class GroupCore:
         for nd in self.nodes:
             nd._feed(now)
         return self._step(poses, now, wall_ns)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class IntraLinks:
+    """The links of a group's batch whose leader is a member too (formation's own links):
+    the cells (row ``r``, column ``c``) and the leader's row ``q``; ``pairs``: each
+    (follower's node, leader id) once."""
+
+    r: np.ndarray
+    c: np.ndarray
+    q: np.ndarray
+    pairs: tuple[tuple[AgentNode, int], ...]
+
+    @classmethod
+    def of(cls, b: AgentBatch, nodes: list[AgentNode]) -> IntraLinks | None:
+        row_of = {int(m): j for j, m in enumerate(b.members.tolist())}
+        li = b.leader_idx
+        inside = b.is_follower[:, None] & np.isin(li, np.array(sorted(row_of)))
+        r, c = np.nonzero(inside)
+        if not r.size:
+            return None
+        q = np.array([row_of[int(g)] for g in li[r, c].tolist()], dtype=np.intp)
+        ids = nodes[0].f.ids
+        cells = zip(r.tolist(), c.tolist(), strict=True)
+        pairs = tuple(dict.fromkeys((nodes[j], int(ids[int(li[j, k])])) for j, k in cells))
+        return cls(r, c, q, pairs)
 
 
 # ------------------------------------------------------------------ config from the world

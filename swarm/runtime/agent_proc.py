@@ -319,6 +319,9 @@ class AgentShell:
         matched = self._state_matched
         if matched is None or matched.on:
             self._pub_state.put(codec.encode(state))
+        comp = self.composer
+        if comp is not None and comp.core is not None and comp.core.handed:
+            return  # its followers here have it already (GroupCore._hand_over)
         if self.local_followers:  # after this handler: as a sample from the router would
             assert self.handover is not None
             self.handover.post(self.local_followers, state)

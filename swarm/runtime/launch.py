@@ -447,7 +447,8 @@ async def _launch(s: Scenario, engine: Engine, out: Path, argv: list[str], figur
             mesh = Mesh.open(keys, loop, connect=eps,
                              key=load_key(kdir / "launcher.json5") if kdir is not None else None)
             mesh.watch_liveliness(keys.alive_all, launch.on_alive)
-            mesh.subscribe(keys.tick, launch.on_tick)
+            if launch.plan:  # the ticks only date process-fault requests: 500 a second in a
+                mesh.subscribe(keys.tick, launch.on_tick)  # fast lockstep run, else unread
             scen = tmp / ".scenario.json"
             resolved_scenario_file(scen, s, argv)
             result = tmp / ".result"
