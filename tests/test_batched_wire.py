@@ -44,10 +44,16 @@ def test_batches_round_trip_bit_for_bit() -> None:
     assert codec.decode("poses", codec.encode(BATCH), group=(3, 4)) == BATCH
     c = CommandBatch(7, 0.14, (cmd(3), cmd(4, 6)))  # realtime: an agent a tick behind
     assert codec.decode("cmds", codec.encode(c), group=(3, 4)) == c
-    # each entry is its per-UAV message's fields, without the envelope
+    # the poses and commands as columns: entry j is the j-th value of each of its per-UAV
+    # message's fields (without the envelope); neighbours, a map each
     d = codec.to_wire(BATCH)
-    assert d["kind"] == "poses" and d["v"] == codec.SCHEMA_VERSION
-    assert d["poses"][0] == {k: v for k, v in codec.to_wire(pose(3)).items() if k not in ("v", "kind")}
+    assert d["kind"] == "poses" and d["v"] == codec.SCHEMA_VERSION == 7
+    one = {k: v for k, v in codec.to_wire(pose(3)).items() if k not in ("v", "kind")}
+    assert list(d["poses"]) == list(one) and {k: col[0] for k, col in d["poses"].items()} == one
+    assert d["poses"]["x_m"] == [3.0, 4.0]
+    assert d["neighbors"][0] == {k: v for k, v in codec.to_wire(BATCH.neighbors[0]).items() if k not in ("v", "kind")}
+    assert codec.to_wire(c)["cmds"]["seq"] == [7, 6]
+    assert codec.decode("cmds", codec.encode(CommandBatch(7, 0.14, ())), group=(3, 4)) == CommandBatch(7, 0.14, ())
 
 
 def _wire(d: dict[str, Any]) -> bytes:
@@ -63,16 +69,21 @@ def _bad(change: Any) -> dict[str, Any]:
 
 
 @pytest.mark.parametrize(("change", "field"), [
-    (lambda d: d["poses"].append(d["poses"][0]), "poses[2].uav"),  # twice
-    (lambda d: d["poses"][1].update(uav=9), "poses[1].uav"),  # not in the group
-    (lambda d: d["poses"][1].update(seq=8), "poses[1].seq"),  # another tick
-    (lambda d: d["poses"][0].update(x_m=float("nan")), "poses[0].x_m"),
-    (lambda d: d["poses"][0].update(extra=1), "poses[0].extra"),
-    (lambda d: d["poses"][0].pop("psi_rad"), "poses[0].psi_rad"),
-    (lambda d: d["poses"].__setitem__(0, [1, 2]), "poses[0]"),
+    (lambda d: [col.append(col[0]) for col in d["poses"].values()], "poses.uav[2]"),  # twice
+    (lambda d: d["poses"]["uav"].__setitem__(1, 9), "poses.uav[1]"),  # not in the group
+    (lambda d: d["poses"]["seq"].__setitem__(1, 8), "poses.seq[1]"),  # another tick
+    (lambda d: d["poses"]["x_m"].__setitem__(0, float("nan")), "poses.x_m[0]"),
+    (lambda d: d["poses"]["x_m"].__setitem__(1, "1.0"), "poses.x_m[1]"),
+    (lambda d: d["poses"]["obstacles_seq"].__setitem__(1, -1), "poses.obstacles_seq[1]"),
+    (lambda d: d["poses"]["uav"].__setitem__(0, True), "poses.uav[0]"),
+    (lambda d: d["poses"].update(extra=[1, 2]), "poses.extra"),
+    (lambda d: d["poses"].pop("psi_rad"), "poses.psi_rad"),
+    (lambda d: d["poses"]["y_m"].pop(), "poses.y_m"),  # shorter than the columns before
+    (lambda d: d["poses"].__setitem__("t_s", 0.14), "poses.t_s"),  # not a column
+    (lambda d: d.__setitem__("poses", [d["poses"]]), "poses"),  # not a map of columns
     (lambda d: d["neighbors"][0].update(ids=[3]), "neighbors[0].ids"),  # lists the receiver
     (lambda d: d["neighbors"][0].update(pos=[1.0]), "neighbors[0].pos"),
-    (lambda d: d.update(poses=[d["poses"][0]] * (codec.MAX_GROUP + 1)), "poses"),
+    (lambda d: [col.extend(col[:1] * codec.MAX_GROUP) for col in d["poses"].values()], "poses"),
     (lambda d: d.update(seq=-1), "seq"),
 ])
 def test_bad_batches_name_the_field(change: Any, field: str) -> None:
@@ -84,7 +95,7 @@ def test_bad_batches_name_the_field(change: Any, field: str) -> None:
 def test_a_command_from_the_future_and_oversize_batches_are_refused() -> None:
     with pytest.raises(DecodeError) as e:
         codec.decode("cmds", codec.encode(CommandBatch(6, 0.12, (cmd(3, 7),))), group=(3,))
-    assert e.value.field == "cmds[0].seq"
+    assert e.value.field == "cmds.seq[0]"
     with pytest.raises(DecodeError) as e:
         codec.decode("cmds", b"\x00" * (codec.MAX_BYTES["cmds"] + 1), group=(3,))
     assert e.value.field == "payload"

@@ -184,7 +184,7 @@ def test_wrong_sender_id_rejected() -> None:
     codec.decode("cmd", codec.encode(cmd), sender=5)  # the right one passes
 
 
-@pytest.mark.parametrize("v", [0, 1, 2, 3, 4, 5, 7, 99, _DROP, "6", 6.0])  # this is version 6
+@pytest.mark.parametrize("v", [0, 1, 2, 3, 4, 5, 6, 8, 99, _DROP, "7", 7.0])  # this is version 7
 def test_wrong_version_rejected(v: object) -> None:
     assert _reject(_wire(v=v)).field == "v"
 

@@ -44,8 +44,9 @@ from swarm.core.messages import (
 )
 from swarm.core.obstacles import MAX_PATH_POINTS, MAX_VERTICES, path_problem, polygon_problem, velocity_problem
 
-SCHEMA_VERSION = 6  # 3: neighbors, cmd.safety; 4: obstacle motion, tick.rejoining; 5: batched wire;
-# 6: the faults reply's link counters have `stalled` (head-of-line stalls)
+SCHEMA_VERSION = 7  # 3: neighbors, cmd.safety; 4: obstacle motion, tick.rejoining; 5: batched wire;
+# 6: the faults reply's link counters have `stalled` (head-of-line stalls); 7: a batch's poses
+# and commands as columns
 MAX_ITEMS = 4096  # longest list (obstacles, ids, samples) accepted
 UINT_MAX = 2**31 - 1  # every integer field (ids, ticks, counts) at most this
 UINT63_MAX = 2**63 - 1  # the wall clock (ns) at most this
@@ -238,6 +239,60 @@ def _entries(entry_kind: str) -> Check:
     return check
 
 
+def _columns(entry_kind: str) -> Check:
+    """Per-UAV entries as columns (schema 7): a map of exactly ``entry_kind``'s fields
+    (without the envelope), each a list of one value per entry, all of one length (at
+    most MAX_GROUP); entry j is what the per-UAV message of the j-th values would carry,
+    each value checked as its field is there. A column of plain numbers within bounds is
+    taken at once; else each value goes through its field's check, which names the
+    column and the index (``<name>.<field>[<j>]``)."""
+    def check(kind: str, name: str, v: Any) -> tuple[Any, ...]:
+        if type(v) is not dict:
+            raise DecodeError(kind, name, f"must be a map of columns, got {type(v).__name__}")
+        fields = _FAST[entry_kind]
+        if len(v) != len(fields):
+            for k in v:
+                if k not in _NAMES[entry_kind] or k in ("v", "kind"):
+                    raise DecodeError(kind, f"{name}.{k!s:.40}", "unknown field")
+        n = None
+        cols = []
+        lo, hi = -MAX_ABS, MAX_ABS
+        for field, fcheck, fast in fields:
+            if field not in v:
+                raise DecodeError(kind, f"{name}.{field}", "missing")
+            col = v[field]
+            if type(col) is not list:
+                raise DecodeError(kind, f"{name}.{field}", f"must be an array, got {type(col).__name__}")
+            if n is None:
+                n = len(col)
+                if n > MAX_GROUP:
+                    raise DecodeError(kind, name, f"more than {MAX_GROUP} entries")
+            elif len(col) != n:
+                raise DecodeError(kind, f"{name}.{field}", f"{len(col)} values, not {n} as the columns before")
+            if fast == _F_FLOAT:
+                ok = all(type(x) is float and lo <= x <= hi for x in col)
+            elif fast == _F_UINT:
+                ok = all(type(x) is int and 0 <= x <= UINT_MAX for x in col)
+            elif fast == _F_MODE:
+                ok = all(type(x) is int and x in _MODES for x in col)
+            else:
+                ok = False
+            if not ok:
+                col = [fcheck(kind, f"{name}.{field}[{j}]", x) for j, x in enumerate(col)]
+            cols.append(col)
+        names = [f for f, _, _ in fields]
+        make = _MAKE[entry_kind]
+        return tuple(make(dict(zip(names, row, strict=True))) for row in zip(*cols, strict=True))
+    return check
+
+
+def _enc_columns(entry_kind: str) -> Callable[[Any], dict[str, list[Any]]]:
+    """The columns of per-UAV messages of ``entry_kind`` (:func:`_columns`)."""
+    def enc(msgs: Any) -> dict[str, list[Any]]:
+        return {name: [e(getattr(m, name)) for m in msgs] for name, e in _ENC_OF[_SPECS[entry_kind][0]]}
+    return enc
+
+
 def _groups(kind: str, name: str, v: Any) -> tuple[tuple[int, ...], ...]:
     items = _list(kind, name, v)
     return tuple(_uints(kind, f"{name}[{j}]", g) for j, g in enumerate(items))
@@ -277,7 +332,7 @@ _SPECS: dict[str, tuple[type, tuple[tuple[str, Check], ...]]] = {
                            ("formation", _map), ("ids", _uints), ("tick", _uint), ("wire", _wire),
                            ("groups", _groups))),
 }
-_POSE_ENTRIES, _NB_ENTRIES, _CMD_ENTRIES = _entries("pose"), _entries("neighbors"), _entries("cmd")
+_POSE_ENTRIES, _NB_ENTRIES, _CMD_ENTRIES = _columns("pose"), _entries("neighbors"), _columns("cmd")
 _SPECS["poses"] = (PoseBatch, (("seq", _uint), ("t_s", _float), ("poses", _POSE_ENTRIES),
                                ("neighbors", _NB_ENTRIES)))
 _SPECS["cmds"] = (CommandBatch, (("seq", _uint), ("t_s", _float), ("cmds", _CMD_ENTRIES)))
@@ -312,12 +367,16 @@ _ENC: dict[Check, Callable[[Any], Any]] = {
     _uints: lambda v: [int(x) for x in v], _floats: lambda v: [float(x) for x in v],
     _obstacles: lambda v: [_enc_obstacle(o) for o in v],
     _wire: str, _groups: lambda v: [[int(x) for x in g] for g in v],
-    _POSE_ENTRIES: lambda v: [_entry(m) for m in v], _NB_ENTRIES: lambda v: [_entry(m) for m in v],
-    _CMD_ENTRIES: lambda v: [_entry(m) for m in v],
+    _NB_ENTRIES: lambda v: [_entry(m) for m in v],
 }
-# per message type, each field's name and encoder, in wire order
+# per message type, each field's name and encoder, in wire order (a batch's columns are
+# made of its entries' own: filled in below)
 _ENC_OF: dict[type, tuple[tuple[str, Callable[[Any], Any]], ...]] = {
-    cls: tuple((name, _ENC[check]) for name, check in fs) for cls, fs in _SPECS.values()}
+    cls: tuple((name, _ENC[check]) for name, check in fs) for cls, fs in _SPECS.values()
+    if cls not in (PoseBatch, CommandBatch)}
+_ENC[_POSE_ENTRIES], _ENC[_CMD_ENTRIES] = _enc_columns("pose"), _enc_columns("cmd")
+_ENC_OF.update({cls: tuple((name, _ENC[check]) for name, check in fs)
+                for cls, fs in _SPECS.values() if cls in (PoseBatch, CommandBatch)})
 
 
 def _entry(msg: Message) -> dict[str, Any]:
@@ -491,14 +550,20 @@ def _check_batch(kind: str, m: dict[str, Any], group: tuple[int, ...] | None) ->
         seen: set[int] = set()
         for j, e in enumerate(m[name]):
             if e.uav not in members:
-                raise DecodeError(kind, f"{name}[{j}].uav", f"{e.uav} is not in the key's group")
+                raise DecodeError(kind, _at(name, j, "uav"), f"{e.uav} is not in the key's group")
             if e.uav in seen:
-                raise DecodeError(kind, f"{name}[{j}].uav", f"{e.uav} appears twice")
+                raise DecodeError(kind, _at(name, j, "uav"), f"{e.uav} appears twice")
             seen.add(e.uav)
             # poses are of the batch's tick; commands of at most it (realtime agents step on
             # their own clocks, each on its newest pose)
             if e.seq != m["seq"] if kind == "poses" else e.seq > m["seq"]:
-                raise DecodeError(kind, f"{name}[{j}].seq", f"{e.seq} in a batch of tick {m['seq']}")
+                raise DecodeError(kind, _at(name, j, "seq"), f"{e.seq} in a batch of tick {m['seq']}")
+
+
+def _at(name: str, j: int, field: str) -> str:
+    """The name of entry j's ``field`` in a batch's list ``name``: value j of a column
+    (``poses``, ``cmds``), or the field of map j (``neighbors``)."""
+    return f"{name}[{j}].{field}" if name == "neighbors" else f"{name}.{field}[{j}]"
 
 
 def peek_seq(payload: bytes) -> int | None:
