@@ -19,7 +19,7 @@ import pytest
 
 from swarm.core.config import Scenario, load_scenario
 from swarm.core.enums import Engine
-from swarm.core.messages import AgentReport, NeighborsMsg, ObstaclesMsg, TickMsg, WorldPose
+from swarm.core.messages import AgentReport, CommandBatch, CommandReport, NeighborsMsg, ObstaclesMsg, TickMsg, WorldPose
 from swarm.engines.inproc import run_inprocess
 from swarm.runtime.agent_node import AgentNode, GroupCore, node_from_config
 from swarm.wire import codec
@@ -38,6 +38,7 @@ class FakeBus:
     drop_state: set[tuple[int, int]] = field(default_factory=set)  # (uav, seq): lost once in transit
     now: float = 0.0
     groups: tuple[tuple[int, ...], ...] = ()  # composed processes: their agents step as one batch
+    batched: bool = False  # a composed process's commands reach the world as one cmds batch
 
     def __post_init__(self) -> None:
         self.f = self.s.flight_formation
@@ -106,6 +107,15 @@ class FakeBus:
                 core = self.core_of.get(uid)
                 if core is None:
                     self._publish(uid, self.nodes[uid].step_lockstep())
+                elif self.batched:  # the states each on its key, the commands in one batch
+                    outs = core.step_lockstep()
+                    for nd, out in zip(core.nodes, outs, strict=True):
+                        self._send_state(nd.uav, out.state)
+                    cmds = tuple(out.cmd for nd, out in zip(core.nodes, outs, strict=True)
+                                 if nd.uav not in self.drop_cmd_of)
+                    group = tuple(nd.uav for nd in core.nodes)
+                    wire = codec.encode(CommandBatch(max(c.seq for c in cmds), cmds[0].t_s, cmds))
+                    self.world.on_cmd_columns(codec.decode("cmds", wire, group=group, columns=True), now=self.now)
                 else:
                     for nd, out in zip(core.nodes, core.step_lockstep(), strict=True):
                         self._publish(nd.uav, out)
@@ -386,14 +396,16 @@ GROUPS = {"hex-straight": ((1, 2, 3), (4, 5, 6), (7,)), "v-straight": ((2, 1, 5)
     ("hex-straight", FAULTS), ("hex-straight", ("safety.enabled=true", "init.spread_m=15")),
     ("v-straight", ("safety.enabled=true", "init.spread_m=15", *FAULTS)),
 ])
-def test_composed_agents_stepping_as_one_batch_equal_inprocess_bit_for_bit(name: str, sets: tuple[str, ...]) -> None:
+@pytest.mark.parametrize("batched", [False, True])
+def test_composed_agents_stepping_as_one_batch_equal_inprocess_bit_for_bit(name: str, sets: tuple[str, ...],
+                                                                          batched: bool) -> None:
     """A composed process's agents step as ONE batch (GroupCore): every member gets, bit
     for bit, the command of its own batch of one: the in-process run, with groups whose
     members sense different obstacles (hex-straight, crossing's moving pentagon), link
     faults in every member's seam, and the safety filter (neighbours of every member in
     one batch)."""
     s = load_scenario(name, ["duration_s=12.0" if name != "crossing" else "duration_s=36.0", *sets])
-    bus = FakeBus(s, 4, groups=GROUPS[name])
+    bus = FakeBus(s, 4, groups=GROUPS[name], batched=batched)
     assert bus.cores and all(nd.shared for c in bus.cores for nd in c.nodes)
     w = bus.fly()
     same_as_inprocess(s, w)
@@ -402,6 +414,45 @@ def test_composed_agents_stepping_as_one_batch_equal_inprocess_bit_for_bit(name:
     faulted = FAULTS[0] in sets
     assert any(c._intra is not None for c in bus.cores) != faulted
     assert all(c.handed_steps == (w.sim.n_ticks if c._intra is not None else 0) for c in bus.cores)
+
+
+def _world_at_tick0(s: Scenario) -> WorldNode:
+    w = WorldNode(s, s.flight_formation, "mem", Engine.LOCKSTEP, timeout_s=30.0)
+    for uid in w.ids:
+        w.on_alive(uid, True, now=1.0)
+    w.poll(1.0)
+    return w
+
+
+@pytest.mark.parametrize("case", ["all", "some", "future", "again", "dead"])
+def test_the_worlds_column_intake_equals_one_command_at_a_time(case: str) -> None:
+    """A cmds batch taken in as columns (WorldNode.on_cmd_columns: at once when every
+    entry is of the tick gathered from a live UAV it waits for, else one by one) leaves
+    the world as the same commands through on_message one at a time: stored values,
+    who it still waits for, what it answers, what it rejects (a tick not sent yet)."""
+    s = load_scenario("hex-straight", ["duration_s=2.0", "safety.enabled=true"])
+    a, b = _world_at_tick0(s), _world_at_tick0(s)
+    k = a.k if case != "future" else a.k + 1  # the tick gathered, or one not sent yet
+    ids = [1, 2, 3] if case != "all" else list(a.ids)
+    if case == "dead":
+        for w in (a, b):
+            w.on_alive(2, False, now=1.5)
+    cmds = tuple(CommandReport(u, k, 0.0, 0.5 * u, -0.25, 0.1, 1, 0.2 * u, 3.0 + u, -1.0, u % 3)
+                 for u in ids)
+    if case == "again":  # 1 sent its command already (the world repeated the tick)
+        for w in (a, b):
+            w.on_message("cmd", cmds[0], now=1.9)
+    wire = codec.encode(CommandBatch(max(c.seq for c in cmds), 0.0, cmds))
+    got = a.on_cmd_columns(codec.decode("cmds", wire, group=tuple(ids), columns=True), now=2.0)
+    want = False
+    for c in codec.decode("cmds", wire, group=tuple(ids)).cmds:
+        want = b.on_message("cmd", c, now=2.0) or want
+    assert got == want and a.pending == b.pending and (case != "all" or not a.pending)
+    for attr in ("cmd", "mode", "a_m", "target", "safety", "cmd_seq", "_heard"):
+        np.testing.assert_array_equal(getattr(a, attr), getattr(b, attr), err_msg=attr)
+    assert a.ledger.rejected == b.ledger.rejected
+    assert (a.cmd_seq >= 0).sum() == (0 if case == "future" else len(ids) - (case == "dead"))
+    assert sum(a.ledger.rejected.values()) == (len(ids) if case == "future" else 0)
 
 
 @pytest.mark.parametrize("reparent", [False, True])

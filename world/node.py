@@ -227,6 +227,33 @@ class WorldNode:
             self.second_worlds.append(zid)
         return False
 
+    def on_cmd_columns(self, batch: Any, *, now: float) -> bool:
+        """An agent process's commands (a checked ``cmds`` batch as
+        :class:`~swarm.wire.codec.CommandColumns`): what :meth:`on_message` does with each
+        as a ``cmd``, in their order. Lockstep, every one of the tick gathered from a live
+        UAV it waits for (the usual case): stored at once, no message made per UAV."""
+        c = batch.cols
+        uav, seq = c["uav"], c["seq"]
+        if self.lockstep and self._stage == _COMMANDS and uav:
+            k, index, alive = self.k, self.index, self.ledger.alive
+            rows = [index[u] for u in uav]
+            if (all(q == k for q in seq) and all(alive[i] for i in rows)
+                    and self.pending.issuperset(uav)):
+                self._heard[rows] = now
+                self.cmd[rows] = np.column_stack((c["vx_mps"], c["vy_mps"], c["w_radps"]))
+                self.mode[rows] = c["mode"]
+                self.a_m[rows] = c["a_m"]
+                self.target[rows] = np.column_stack((c["target_x_m"], c["target_y_m"]))
+                if self.safety is not None:
+                    self.safety[rows] = c["safety"]
+                self.cmd_seq[rows] = seq
+                self.pending.difference_update(uav)
+                return not self.pending
+        wake = False
+        for cmd in batch.entries():
+            wake = self.on_message("cmd", cmd, now=now) or wake
+        return wake
+
     def _on_cmd(self, msg: CommandReport, now: float) -> bool:
         i = self.index[msg.uav]
         if not self.ledger.alive[i]:

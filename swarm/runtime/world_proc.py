@@ -94,18 +94,14 @@ class WorldShell:
     def on_data(self, key: str, payload: bytes) -> None:
         node = self.node
         try:
-            kind, _, msg = codec.decode_keyed(self.keys.parse(key), key, payload, node.index)
+            kind, _, msg = codec.decode_keyed(self.keys.parse(key), key, payload, node.index, columns=True)
         except DecodeError as e:
             node.on_reject(e.kind, str(e))
             return
         if kind == "poses":  # the world's own batches (a monitor's kind): not its input
             return
         if kind == "cmds":  # one agent process's commands: each as its uav/<id>/cmd would be
-            now = self.loop.time()
-            wake = False
-            for c in msg.cmds:
-                wake = node.on_message("cmd", c, now=now) or wake
-            self._poke(wake)
+            self._poke(node.on_cmd_columns(msg, now=self.loop.time()))
             return
         self._poke(node.on_message(kind, msg, now=self.loop.time()))
 

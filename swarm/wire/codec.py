@@ -247,43 +247,52 @@ def _columns(entry_kind: str) -> Check:
     taken at once; else each value goes through its field's check, which names the
     column and the index (``<name>.<field>[<j>]``)."""
     def check(kind: str, name: str, v: Any) -> tuple[Any, ...]:
-        if type(v) is not dict:
-            raise DecodeError(kind, name, f"must be a map of columns, got {type(v).__name__}")
-        fields = _FAST[entry_kind]
-        if len(v) != len(fields):
-            for k in v:
-                if k not in _NAMES[entry_kind] or k in ("v", "kind"):
-                    raise DecodeError(kind, f"{name}.{k!s:.40}", "unknown field")
-        n = None
-        cols = []
-        lo, hi = -MAX_ABS, MAX_ABS
-        for field, fcheck, fast in fields:
-            if field not in v:
-                raise DecodeError(kind, f"{name}.{field}", "missing")
-            col = v[field]
-            if type(col) is not list:
-                raise DecodeError(kind, f"{name}.{field}", f"must be an array, got {type(col).__name__}")
-            if n is None:
-                n = len(col)
-                if n > MAX_GROUP:
-                    raise DecodeError(kind, name, f"more than {MAX_GROUP} entries")
-            elif len(col) != n:
-                raise DecodeError(kind, f"{name}.{field}", f"{len(col)} values, not {n} as the columns before")
-            if fast == _F_FLOAT:
-                ok = all(type(x) is float and lo <= x <= hi for x in col)
-            elif fast == _F_UINT:
-                ok = all(type(x) is int and 0 <= x <= UINT_MAX for x in col)
-            elif fast == _F_MODE:
-                ok = all(type(x) is int and x in _MODES for x in col)
-            else:
-                ok = False
-            if not ok:
-                col = [fcheck(kind, f"{name}.{field}[{j}]", x) for j, x in enumerate(col)]
-            cols.append(col)
-        names = [f for f, _, _ in fields]
-        make = _MAKE[entry_kind]
-        return tuple(make(dict(zip(names, row, strict=True))) for row in zip(*cols, strict=True))
+        cols = _column_values(entry_kind, kind, name, v)
+        make, names = _MAKE[entry_kind], list(cols)
+        return tuple(make(dict(zip(names, row, strict=True))) for row in zip(*cols.values(), strict=True))
+    _COLUMN_KINDS[check] = entry_kind
     return check
+
+
+_COLUMN_KINDS: dict[Check, str] = {}  # a batch field's column check -> its entries' kind
+
+
+def _column_values(entry_kind: str, kind: str, name: str, v: Any) -> dict[str, list[Any]]:
+    """The checked columns of :func:`_columns` (field -> values, in the field order)."""
+    if type(v) is not dict:
+        raise DecodeError(kind, name, f"must be a map of columns, got {type(v).__name__}")
+    fields = _FAST[entry_kind]
+    if len(v) != len(fields):
+        for k in v:
+            if k not in _NAMES[entry_kind] or k in ("v", "kind"):
+                raise DecodeError(kind, f"{name}.{k!s:.40}", "unknown field")
+    n = None
+    cols: dict[str, list[Any]] = {}
+    lo, hi = -MAX_ABS, MAX_ABS
+    for field, fcheck, fast in fields:
+        if field not in v:
+            raise DecodeError(kind, f"{name}.{field}", "missing")
+        col = v[field]
+        if type(col) is not list:
+            raise DecodeError(kind, f"{name}.{field}", f"must be an array, got {type(col).__name__}")
+        if n is None:
+            n = len(col)
+            if n > MAX_GROUP:
+                raise DecodeError(kind, name, f"more than {MAX_GROUP} entries")
+        elif len(col) != n:
+            raise DecodeError(kind, f"{name}.{field}", f"{len(col)} values, not {n} as the columns before")
+        if fast == _F_FLOAT:
+            ok = all(type(x) is float and lo <= x <= hi for x in col)
+        elif fast == _F_UINT:
+            ok = all(type(x) is int and 0 <= x <= UINT_MAX for x in col)
+        elif fast == _F_MODE:
+            ok = all(type(x) is int and x in _MODES for x in col)
+        else:
+            ok = False
+        if not ok:
+            col = [fcheck(kind, f"{name}.{field}[{j}]", x) for j, x in enumerate(col)]
+        cols[field] = col
+    return cols
 
 
 def _enc_columns(entry_kind: str) -> Callable[[Any], dict[str, list[Any]]]:
@@ -462,18 +471,23 @@ def unpack(kind: str, payload: bytes | bytearray | memoryview) -> dict[str, Any]
 
 
 def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | None = None,
-           group: tuple[int, ...] | None = None) -> Any:
+           group: tuple[int, ...] | None = None, columns: bool = False) -> Any:
     """Decode and validate one message of ``kind``; ``sender`` is the id in its key (if any),
     ``group`` the UAV ids in a batch's key (every entry must be one of them, once).
+    ``columns``: a ``cmds`` batch as :class:`CommandColumns` (checked the same, no
+    message made per entry).
 
     Raises :class:`DecodeError` (``.kind``, ``.field``) on anything invalid.
     """
     if kind not in _SPECS:
         raise DecodeError(kind, "kind", "unknown message kind")
     obj = unpack(kind, payload)
-    values = _fields(kind, kind, obj, _NAMES[kind])
+    columns = columns and kind == "cmds"
+    values = _fields(kind, kind, obj, _NAMES[kind], columns=columns)
     if kind in BATCH_KINDS:
         _check_batch(kind, values, group)
+    if columns:
+        return CommandColumns(values["seq"], values["t_s"], values["cmds"])
     if sender is not None and values.get("uav", sender) != sender:
         raise DecodeError(kind, "uav",
                           f"sender id {values['uav']} does not match the key's id {sender}")
@@ -481,10 +495,11 @@ def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | 
 
 
 def _fields(kind: str, entry_kind: str, obj: dict[str, Any], allowed: frozenset[str],
-            entry: tuple[str, int] | None = None) -> dict[str, Any]:
+            entry: tuple[str, int] | None = None, columns: bool = False) -> dict[str, Any]:
     """The checked fields of ``obj``, a map of ``entry_kind``'s fields (a message, or entry
     ``entry = (list name, index)`` of a batch of ``kind``, whose field names then start
-    with ``<list name>[<index>].``): exactly those of ``allowed``, each by its check.
+    with ``<list name>[<index>].``): exactly those of ``allowed``, each by its check
+    (``columns``: a batch's columns checked, not made into messages).
 
     A plain number within its field's bounds is taken inline (what its check would
     return, without the call); anything else goes through the check, which says what is
@@ -511,6 +526,9 @@ def _fields(kind: str, entry_kind: str, obj: dict[str, Any], allowed: frozenset[
                 continue
         elif fast == _F_MODE and t is int and v in _MODES:
             values[name] = v
+            continue
+        if columns and check in _COLUMN_KINDS:
+            values[name] = _column_values(_COLUMN_KINDS[check], kind, name, v)
             continue
         values[name] = check(kind, _prefix(entry) + name, v)
     if entry_kind == "neighbors":
@@ -546,24 +564,52 @@ def _check_batch(kind: str, m: dict[str, Any], group: tuple[int, ...] | None) ->
     if group is None:
         raise DecodeError(kind, "key", "a batch needs the group of its key")
     members = set(group)
+    k = m["seq"]
     for name in ("poses", "neighbors") if kind == "poses" else ("cmds",):
+        v = m[name]
+        if type(v) is dict:  # checked columns (decode(..., columns=True))
+            uavs, seqs = v["uav"], v["seq"]
+        else:
+            uavs, seqs = [e.uav for e in v], [e.seq for e in v]
+        distinct = set(uavs)
+        # poses are of the batch's tick; commands of at most it (realtime agents step on
+        # their own clocks, each on its newest pose)
+        if (len(distinct) == len(uavs) and distinct <= members
+                and (all(q == k for q in seqs) if kind == "poses" else max(seqs, default=k) <= k)):
+            continue
         seen: set[int] = set()
-        for j, e in enumerate(m[name]):
-            if e.uav not in members:
-                raise DecodeError(kind, _at(name, j, "uav"), f"{e.uav} is not in the key's group")
-            if e.uav in seen:
-                raise DecodeError(kind, _at(name, j, "uav"), f"{e.uav} appears twice")
-            seen.add(e.uav)
-            # poses are of the batch's tick; commands of at most it (realtime agents step on
-            # their own clocks, each on its newest pose)
-            if e.seq != m["seq"] if kind == "poses" else e.seq > m["seq"]:
-                raise DecodeError(kind, _at(name, j, "seq"), f"{e.seq} in a batch of tick {m['seq']}")
+        for j, (u, q) in enumerate(zip(uavs, seqs, strict=True)):  # which one is wrong
+            if u not in members:
+                raise DecodeError(kind, _at(name, j, "uav"), f"{u} is not in the key's group")
+            if u in seen:
+                raise DecodeError(kind, _at(name, j, "uav"), f"{u} appears twice")
+            seen.add(u)
+            if q != k if kind == "poses" else q > k:
+                raise DecodeError(kind, _at(name, j, "seq"), f"{q} in a batch of tick {k}")
 
 
 def _at(name: str, j: int, field: str) -> str:
     """The name of entry j's ``field`` in a batch's list ``name``: value j of a column
     (``poses``, ``cmds``), or the field of map j (``neighbors``)."""
     return f"{name}[{j}].{field}" if name == "neighbors" else f"{name}.{field}[{j}]"
+
+
+@dataclasses.dataclass(frozen=True)
+class CommandColumns:
+    """A checked ``cmds`` batch as its columns (:func:`decode` with ``columns``): each field
+    of ``cmd`` -> its values, entry j the j-th of each. What the world takes in, without a
+    :class:`CommandReport` made per UAV (:meth:`entries` makes them)."""
+
+    seq: int
+    t_s: float
+    cols: dict[str, list[Any]]
+
+    def __len__(self) -> int:
+        return len(self.cols["uav"])
+
+    def entries(self) -> tuple[CommandReport, ...]:
+        make, names = _MAKE["cmd"], list(self.cols)
+        return tuple(make(dict(zip(names, row, strict=True))) for row in zip(*self.cols.values(), strict=True))
 
 
 def peek_seq(payload: bytes) -> int | None:
@@ -632,9 +678,10 @@ def decode_state(payload: bytes, sender: int) -> StateMsg:
 
 
 def decode_keyed(parsed: tuple[str, int | None], key: str, payload: bytes,
-                 members: Any) -> tuple[str, int | None, Any]:
+                 members: Any, *, columns: bool = False) -> tuple[str, int | None, Any]:
     """Decode a sample of a run from its parsed key ``(kind, uav id)``: an unknown key,
-    an invalid payload or a UAV not in ``members`` raise :class:`DecodeError`."""
+    an invalid payload or a UAV not in ``members`` raise :class:`DecodeError`
+    (``columns``: see :func:`decode`)."""
     kind, uid = parsed
     if kind == "unknown":
         raise DecodeError("unknown", "key", f"not a protocol key: {key[:120]!r}")
@@ -642,7 +689,7 @@ def decode_keyed(parsed: tuple[str, int | None], key: str, payload: bytes,
         group = group_of_key(key)
         if group is None or not all(u in members for u in group):
             raise DecodeError(kind, "key", f"not a group of the formation: {key[:120]!r}")
-        return kind, None, decode(kind, payload, group=group)
+        return kind, None, decode(kind, payload, group=group, columns=columns)
     msg = decode(kind, payload, sender=uid)
     if uid is not None and uid not in members:
         raise DecodeError(kind, "uav", f"{uid} is not in the formation")
@@ -672,6 +719,7 @@ def canonical_id(s: str) -> int | None:
     return int(s) if ok else None
 
 
+@functools.lru_cache(maxsize=64)  # a process reads the same few keys at every tick
 def group_of_key(key: str) -> tuple[int, ...] | None:
     """The UAV ids of a ``.../group/<ids>/<kind>`` key in the canonical form of
     :func:`group_key` (distinct, at most MAX_GROUP), or None."""
