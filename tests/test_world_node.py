@@ -19,11 +19,20 @@ import pytest
 
 from swarm.core.config import Scenario, load_scenario
 from swarm.core.enums import Engine
-from swarm.core.messages import AgentReport, CommandBatch, CommandReport, NeighborsMsg, ObstaclesMsg, TickMsg, WorldPose
+from swarm.core.messages import (
+    AgentReport,
+    CommandBatch,
+    CommandReport,
+    NeighborsMsg,
+    ObstaclesMsg,
+    PoseBatch,
+    TickMsg,
+    WorldPose,
+)
 from swarm.engines.inproc import run_inprocess
 from swarm.runtime.agent_node import AgentNode, GroupCore, node_from_config
 from swarm.wire import codec
-from world.node import RESEND_S, AskLauncher, CollectCounters, Send, WorldNode
+from world.node import RESEND_S, AskLauncher, CollectCounters, PoseRows, Send, WorldNode
 
 COLUMNS = ("x", "y", "psi", "mode", "target", "a_m", "cmd", "clearance", "slot")
 
@@ -43,6 +52,7 @@ class FakeBus:
     def __post_init__(self) -> None:
         self.f = self.s.flight_formation
         self.world = WorldNode(self.s, self.f, "mem", Engine.LOCKSTEP, timeout_s=30.0)
+        self.world.pose_rows = self.batched
         # what an agent gets from the world's queryable
         self.cfg = codec.decode("config", codec.encode(self.world.config_reply()))
         self.nodes: dict[int, AgentNode] = {}
@@ -68,7 +78,24 @@ class FakeBus:
         self.world.on_alive(uid, False, now=self.now)
 
     # ---- the wire
-    def _world_sends(self, msg: ObstaclesMsg | WorldPose | TickMsg | NeighborsMsg) -> None:
+    def _world_sends(self, msg: ObstaclesMsg | WorldPose | TickMsg | NeighborsMsg | PoseRows) -> None:
+        if isinstance(msg, PoseRows):  # the batched wire: one poses batch per group, as the shell puts it
+            index = self.world.index
+            sent = set(msg.rows)
+            for g in self.groups:
+                sel = sorted(index[u] for u in g if index[u] in sent)
+                if not sel:
+                    continue
+                poses = msg.poses(self.world.ids, sel)
+                cols = {"uav": [q.uav for q in poses], "x_m": [q.x_m for q in poses], "y_m": [q.y_m for q in poses],
+                        "psi_rad": [q.psi_rad for q in poses], "obstacles_seq": [q.obstacles_seq for q in poses]}
+                wire = codec.encode_poses(msg.seq, msg.t_s, cols)
+                assert wire == codec.encode(PoseBatch(msg.seq, msg.t_s, poses))
+                for q in codec.decode("poses", wire, group=g).poses:
+                    self.sent.append(q)
+                    if q.uav in self.nodes:
+                        self.nodes[q.uav].on_pose(q)
+            return
         kind = codec.kind_of(msg)
         payload = codec.encode(msg)
         self.sent.append(codec.decode(kind, payload))

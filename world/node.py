@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -68,9 +69,32 @@ WARN_FIRST = 20  # log the first rejections, then every 1000th
 # ------------------------------------------------------------------ actions
 @dataclass(frozen=True)
 class Send:
-    """Put ``msg`` on its key (obstacles and pose: ``uav/<id>/...``; tick: ``world/tick``)."""
+    """Put ``msg`` on its key (obstacles and pose: ``uav/<id>/...``; tick: ``world/tick``;
+    :class:`PoseRows`: the batched wire's poses, ``group/<ids>/poses``)."""
 
-    msg: ObstaclesMsg | NeighborsMsg | WorldPose | TickMsg
+    msg: ObstaclesMsg | NeighborsMsg | WorldPose | TickMsg | PoseRows
+
+
+@dataclass(frozen=True)
+class PoseRows:
+    """Tick ``seq``'s poses of the UAVs at formation indices ``rows`` (in order), as the
+    world holds them (:attr:`WorldNode.pose_rows`): row i's pose is the
+    :class:`WorldPose` of ``ids[i]`` with ``x_m, y_m = p[i]``, ``psi[i]`` and
+    ``obstacles_seq[i]``. One action a tick, not a message per UAV (the shell puts them
+    in its agent processes' batches)."""
+
+    seq: int
+    t_s: float
+    rows: list[int]
+    p: list[list[float]]
+    psi: list[float]
+    obstacles_seq: list[int]
+
+    def poses(self, ids: Sequence[int], rows: Iterable[int] | None = None) -> tuple[WorldPose, ...]:
+        """The poses of ``rows`` (default: all of this tick's), each as its own message."""
+        k, t, p, psi, obs = self.seq, self.t_s, self.p, self.psi, self.obstacles_seq
+        return tuple(WorldPose(int(ids[i]), k, t, p[i][0], p[i][1], psi[i], obs[i])
+                     for i in (self.rows if rows is None else rows))
 
 
 @dataclass(frozen=True)
@@ -141,6 +165,8 @@ class WorldNode:
         self._token_waits: set[int] = set()  # lockstep: restarts awaiting the fresh token
         self._wait_until: float | None = None  # deadline of the current wait
         self._out: list[Action] = []
+        # the shell's batched wire: a tick's poses as one PoseRows, not a WorldPose each
+        self.pose_rows = False
         self._stage = _STARTING
         self._start_deadline: float | None = None
         self._t0: float | None = None  # realtime: the shell's time of tick 0
@@ -425,6 +451,7 @@ class WorldNode:
         else:
             moved = (sensed != sent).any(axis=1).tolist()
         pl, psil, live = p.tolist(), psi.tolist(), alive.tolist()
+        rows: list[int] | None = [] if self.pose_rows else None
         for i, uid in enumerate(self.ids):
             if not live[i] or (only is not None and uid not in only):
                 continue
@@ -448,7 +475,12 @@ class WorldNode:
                 out.append(Send(NeighborsMsg(uid, k, t, tuple(ids[js].tolist()),
                                              tuple(p[js].ravel().tolist()),
                                              tuple(sim.v[js].ravel().tolist()))))
-            out.append(Send(WorldPose(uid, k, t, pl[i][0], pl[i][1], psil[i], self._obs_seq[i])))
+            if rows is not None:
+                rows.append(i)
+            else:
+                out.append(Send(WorldPose(uid, k, t, pl[i][0], pl[i][1], psil[i], self._obs_seq[i])))
+        if rows is not None:
+            out.append(Send(PoseRows(k, t, rows, pl, psil, list(self._obs_seq))))
         out.append(Send(self._tick_msg()))
 
     def _stale_rows(self) -> np.ndarray:

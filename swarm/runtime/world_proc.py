@@ -32,7 +32,7 @@ from swarm.runtime.lifecycle import die_with_parent, until_signal
 from swarm.wire import codec
 from swarm.wire.keys import Key
 from swarm.wire.transport import Keys, Mesh, get_blocking, liveliness_keys
-from world.node import REJECT_KINDS, AskLauncher, CollectCounters, Send, WorldNode
+from world.node import REJECT_KINDS, AskLauncher, CollectCounters, PoseRows, Send, WorldNode
 from world.result import RunResult
 
 log = logging.getLogger(__name__)
@@ -82,6 +82,12 @@ class WorldShell:
         self._pub_group = {gid: mesh.publisher(self.keys.group(gid, "poses"), reliable=lockstep)
                            for gid in dict.fromkeys(self._group_of.values())}
         self._batch: dict[str, tuple[list[WorldPose], list[NeighborsMsg]]] = {}
+        # each group's formation indices, in formation order (the order of its batch's poses)
+        index = self.node.index
+        self._group_rows = ({codec.group_key(g): sorted(index[u] for u in g) for g in opts.groups}
+                            if self.batched else {})
+        self._rows: PoseRows | None = None  # the tick's poses, put in the batches with it
+        self.node.pose_rows = self.batched
         self._wake: asyncio.Future[None] | None = None
         self._bg: set[asyncio.Task[Any]] = set()
         self.error: BaseException | None = None
@@ -130,7 +136,9 @@ class WorldShell:
     def _perform(self, a: Send | AskLauncher | CollectCounters) -> None:
         if isinstance(a, Send):
             m = a.msg
-            if isinstance(m, WorldPose):
+            if isinstance(m, PoseRows):
+                self._rows = m
+            elif isinstance(m, WorldPose):
                 if self.batched:
                     self._batch.setdefault(self._group_of[m.uav], ([], []))[0].append(m)
                 else:
@@ -144,6 +152,9 @@ class WorldShell:
                     self._pub_nb[m.uav].put(codec.encode(m))
             else:
                 assert isinstance(m, TickMsg)
+                if self._rows is not None:
+                    self._put_rows(self._rows)
+                    self._rows = None
                 if self._batch:
                     for gid, (poses, nbs) in self._batch.items():
                         self._pub_group[gid].put(codec.encode(PoseBatch(m.seq, m.t_s, tuple(poses), tuple(nbs))))
@@ -153,6 +164,24 @@ class WorldShell:
             self._background(self._ask_launcher(a))
         else:
             self._background(self._collect(a))
+
+    def _put_rows(self, r: PoseRows) -> None:
+        """The tick's poses (and the neighbours gathered for it) as one batch per group
+        that has any, its columns read from the world's rows (docs/PROTOCOL.md, "Batched
+        wire"); a group with neighbours only is left to the batches of messages."""
+        ids, p, psi, obs = self.node.ids, r.p, r.psi, r.obstacles_seq
+        sent = [False] * len(ids)
+        for i in r.rows:
+            sent[i] = True
+        for gid, rows in self._group_rows.items():
+            sel = [i for i in rows if sent[i]]
+            if not sel:
+                continue
+            nbs = self._batch.pop(gid, ([], []))[1]
+            cols = {"uav": [int(ids[i]) for i in sel], "x_m": [p[i][0] for i in sel],
+                    "y_m": [p[i][1] for i in sel], "psi_rad": [psi[i] for i in sel],
+                    "obstacles_seq": [int(obs[i]) for i in sel]}
+            self._pub_group[gid].put(codec.encode_poses(r.seq, r.t_s, cols, nbs))
 
     def _background(self, coro: Any) -> None:
         task = self.loop.create_task(coro)

@@ -430,6 +430,20 @@ def to_wire(msg: Message) -> dict[str, Any]:
     return d
 
 
+def encode_poses(seq: int, t_s: float, cols: dict[str, list[Any]], neighbors: Any = ()) -> bytes:
+    """A ``poses`` batch from its columns (``uav``, ``x_m``, ``y_m``, ``psi_rad``,
+    ``obstacles_seq``: one value each per pose; ``seq`` and ``t_s`` are the batch's):
+    the bytes :func:`encode` gives of the :class:`PoseBatch` of those poses, without a
+    message made per pose (the world's batched wire)."""
+    n = len(cols["uav"])
+    d = {"v": SCHEMA_VERSION, "kind": "poses", "seq": int(seq), "t_s": float(t_s),
+         "poses": {"uav": cols["uav"], "seq": [int(seq)] * n, "t_s": [float(t_s)] * n,
+                   "x_m": cols["x_m"], "y_m": cols["y_m"], "psi_rad": cols["psi_rad"],
+                   "obstacles_seq": cols["obstacles_seq"]},
+         "neighbors": [_entry(m) for m in neighbors]}
+    return msgpack.packb(d, use_bin_type=True)
+
+
 def encode(msg: Message) -> bytes:
     """Pack a message (float64 for every float: exact round trip)."""
     return msgpack.packb(to_wire(msg), use_bin_type=True)
