@@ -22,7 +22,15 @@ from test_security import K, Sink, until_heard
 from timeseries_util import assert_same_timeseries
 
 from swarm.core.errors import DecodeError
-from swarm.core.messages import CommandBatch, CommandReport, NeighborsMsg, PoseBatch, WorldPose
+from swarm.core.messages import (
+    CommandBatch,
+    CommandReport,
+    NeighborsMsg,
+    PoseBatch,
+    StateBatch,
+    StateMsg,
+    WorldPose,
+)
 from swarm.wire import codec
 from swarm.wire.keys import acl
 from swarm.wire.transport import Keys, open_session
@@ -92,6 +100,24 @@ def test_bad_batches_name_the_field(change: Any, field: str) -> None:
     assert e.value.field == field, e.value
 
 
+def test_a_states_batch_round_trips_and_names_a_bad_value() -> None:
+    """A lockstep process's states batch: each entry what its uav/<id>/state carries
+    (stale a column of id arrays), all of the batch's tick, each UAV once."""
+    b = StateBatch(7, 0.14, (StateMsg(3, 7, 0.14, 1.0, -2.0, 0.1, 0.5, 1, (), 11),
+                             StateMsg(4, 7, 0.14, 4.0, -2.0, 0.1, 0.0, 1, (3,), 12)))
+    assert codec.decode("states", codec.encode(b), group=(3, 4)) == b
+    assert codec.to_wire(b)["states"]["stale"] == [[], [3]]
+    for change, field in [(lambda d: d["states"]["stale"].__setitem__(1, [-3]), "states.stale[1][0]"),
+                          (lambda d: d["states"]["seq"].__setitem__(0, 6), "states.seq[0]"),
+                          (lambda d: d["states"]["uav"].__setitem__(1, 3), "states.uav[1]"),
+                          (lambda d: d["states"]["wall_ns"].__setitem__(0, -1), "states.wall_ns[0]")]:
+        d = codec.to_wire(b)
+        change(d)
+        with pytest.raises(DecodeError) as e:
+            codec.decode("states", _wire(d), group=(3, 4))
+        assert e.value.field == field, e.value
+
+
 def test_a_command_from_the_future_and_oversize_batches_are_refused() -> None:
     with pytest.raises(DecodeError) as e:
         codec.decode("cmds", codec.encode(CommandBatch(6, 0.12, (cmd(3, 7),))), group=(3,))
@@ -128,7 +154,7 @@ def test_acl_gives_a_group_its_batch_keys_only() -> None:
     a = acl([1, 2, 3, 4, 5], run="r", groups=[(2, 3)])
     rules = {r["id"]: r for r in a["rules"]}
     policy = {p["id"]: set(p["rules"]) for p in a["policies"]}
-    assert rules["uavs-2-3-batch-put"]["key_exprs"] == ["swarm/r/group/2-3/cmds"]
+    assert rules["uavs-2-3-batch-put"]["key_exprs"] == ["swarm/r/group/2-3/cmds", "swarm/r/group/2-3/states"]
     assert rules["uavs-2-3-batch-own"]["key_exprs"] == ["swarm/r/group/2-3/poses"]
     assert {"uavs-2-3-batch-put", "uavs-2-3-batch-own"} <= policy["uavs-2-3"]
     assert "swarm/r/group/*/poses" in rules["world-put"]["key_exprs"]
@@ -141,10 +167,13 @@ def test_a_group_puts_its_commands_and_forges_no_poses(group_router: Any) -> Non
     until_heard(grp, K.group("2-3", "cmds"), sink, b"cmds-2-3")
     grp.put(K.group("2-3", "poses"), b"forged-poses")  # the world's to put
     grp.put(K.group("4", "cmds"), b"forged-cmds-4")  # another process's
+    grp.put(K.group("4", "states"), b"forged-states-4")
+    grp.put(K.group("2-3", "states"), b"states-2-3")  # its own
     grp.put(K.group("2-3", "cmds"), b"probe")
     assert sink.wait(b"probe")
     got = sink.payloads()
-    for bad in (b"forged-poses", b"forged-cmds-4"):
+    assert b"states-2-3" in got
+    for bad in (b"forged-poses", b"forged-cmds-4", b"forged-states-4"):
         assert bad not in got, (bad, got)
 
 

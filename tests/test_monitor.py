@@ -407,6 +407,33 @@ def comparable_metrics(out: Path) -> dict[str, Any]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(90)
+def test_monitor_records_every_state_of_a_composed_batched_lockstep_run(no_orphans: None, tmp_path: Path,
+                                                                        router: str, procs: Any) -> None:
+    """Agents in processes (1-3), (4-6), (7) on the batched wire: the states no other
+    process listens to travel in each process's ``states`` batch, the others on their own
+    keys; a monitor attached before the agents still logs every state of every step, once,
+    and the run's metrics are those of one process per UAV."""
+    groups = ((1, 2, 3), (4, 5, 6), (7,))
+    out = tmp_path / "run"
+    world = start_world(procs, tmp_path, router, "mon3", out, "--wire", "batched", "--groups",
+                        ";".join(",".join(str(u) for u in g) for g in groups))
+    mon = start_monitor(procs, tmp_path, "monitor", "--connect", router, "--save",
+                        str(tmp_path / "live.rrd"), "--rate-hz", "0", "--run", "mon3")
+    ready(mon, tmp_path / "monitor.log")
+    agents = [spawn(procs, tmp_path / f"agents-{g[0]}.log", "agent", "--id", ",".join(str(u) for u in g),
+                    "--connect", router, "--run", "mon3") for g in groups]
+    finish_run(world, agents, tmp_path / "world-mon3.log")
+    s = summary(mon)
+    assert mon.returncode == 0 and s["reason"] == "done" and s["lost"] == []
+    assert s["states_logged"] == 500 * len(IDS) and not any(s["rejected"].values())
+    # 1-3 and 4-6 each batched the states of theirs that no other process follows
+    assert s["received"]["states"] == 2 * 500 and s["received"]["state"] < 500 * len(IDS)
+    t, _ = column(tmp_path / "live.rrd", "/metrics/deviation/uav5", "Scalars:scalars")
+    assert t.size == 500
+
+
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_monitor_records_a_lockstep_run(no_orphans: None, tmp_path: Path, router: str,
                                         procs: Any) -> None:

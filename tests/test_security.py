@@ -91,7 +91,7 @@ def test_acl_default_deny_and_one_policy_per_role() -> None:
     assert subj["router-cert"]["cert_common_names"] == ["bearing-swarm router"]
     rules = {r["id"]: r for r in a["rules"]}
     assert rules["uav-2-put"]["key_exprs"] == ["swarm/r/uav/2/state", "swarm/r/uav/2/cmd", "swarm/r/uav/2/report",
-                                              "swarm/r/group/2/cmds"]
+                                              "swarm/r/group/2/cmds", "swarm/r/group/2/states"]
     assert rules["uav-2-token"]["key_exprs"] == ["swarm/r/alive/uav/2"]
     policy = {p["id"]: p["rules"] for p in a["policies"]}
     assert not any("put" in rules[r]["messages"] and rules[r]["flows"] == ["ingress"] for r in policy["monitor"])

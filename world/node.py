@@ -57,7 +57,7 @@ from world.verdict import Evidence, verdict
 log = logging.getLogger(__name__)
 
 REJECT_KINDS = ("state", "cmd", "pose", "obstacles", "neighbors", "tick", "report", "poses", "cmds",
-                "unknown")
+                "states", "unknown")
 RESEND_S = 1.0  # lockstep: send tick k again if a live agent has not answered after this
 REPORT_WAIT_S = 3.0  # the fault counters' query waits this long
 REPORT_WAIT_MAX_S = 20.0  # reports: wait for every agent still up at most this long (a loaded host)

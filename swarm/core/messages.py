@@ -183,6 +183,18 @@ class PoseBatch:
 
 
 @dataclass(frozen=True)
+class StateBatch:
+    """Batched wire, lockstep (key ``group/<ids>/states``): the tick-``seq`` states of the
+    UAVs of one agent process that no UAV of another process listens to (those go on
+    ``uav/<id>/state``), each entry what its per-UAV message would carry: for monitors
+    and the world's stale-link ledger."""
+
+    seq: int
+    t_s: float
+    states: tuple[StateMsg, ...] = ()
+
+
+@dataclass(frozen=True)
 class CommandBatch:
     """Batched wire (key ``group/<ids>/cmds``): the commands of an agent process's UAVs, each
     entry what its ``uav/<id>/cmd`` would carry."""

@@ -26,8 +26,9 @@ from world.recorder import nominal_slots
 log = logging.getLogger(__name__)
 
 REJECT_KINDS = ("state", "cmd", "pose", "obstacles", "neighbors", "tick", "report", "poses", "cmds",
-                "unknown")
-RECEIVE_KINDS = ("state", "cmd", "pose", "obstacles", "neighbors", "tick", "report", "poses", "cmds")
+                "states", "unknown")
+RECEIVE_KINDS = ("state", "cmd", "pose", "obstacles", "neighbors", "tick", "report", "poses", "cmds",
+                 "states")
 WARN_FIRST = 20  # log the first rejections, then every 1000th
 HISTORY = 32  # states kept per UAV to draw the formation of one step
 
@@ -164,6 +165,9 @@ class MonitorCore:
         elif kind == "cmds":  # the batched wire: an agent process's commands
             for c in msg.cmds:
                 self._on_cmd(c)
+        elif kind == "states":  # the batched wire (lockstep): a process's other states
+            for st in msg.states:
+                self._on_state(st)
         elif kind == "tick":
             self._on_tick(msg)
         # pose(s), obstacles, neighbors, report: validated and counted; the state and the

@@ -66,6 +66,14 @@ LISTEN_DEPTH = 2
 FAST_HANDOVER = os.environ.get("SWARM_FAST_HANDOVER", "1") != "0"
 
 
+def first_listen(s: Scenario, f: Formation, i: int) -> tuple[int, ...]:
+    """The UAVs whose states the agent of formation index ``i`` listens to from the start:
+    those one loss can make its leaders (re-parenting), else its own leaders (sorted)."""
+    if s.resilience.reparent:
+        return potential_leaders(f, i, LISTEN_DEPTH)
+    return tuple(sorted(set(f.leaders[i])))
+
+
 class Link(Protocol):
     """What sits between a leader and this agent (``faults.layer.FaultLayer`` or nothing)."""
 
@@ -149,7 +157,7 @@ class AgentNode:
         # can: :meth:`take_new_listens`), and passes a state on (through its link) only
         # while the tick's lost and rejoining lists make its sender a leader
         self.reparent = s.resilience.reparent
-        self.listen: tuple[int, ...] = potential_leaders(f, self.index, LISTEN_DEPTH) if self.reparent else own
+        self.listen: tuple[int, ...] = first_listen(s, f, self.index)
         self._new_listens: list[int] = []
         self._late: dict[int, int] = {}  # leaders listened to from tick k on (lockstep: see lockstep_ready)
         self._layer1 = frozenset(int(f.ids[j]) for j in range(f.n) if f.layer[j] == 1)

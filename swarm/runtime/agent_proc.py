@@ -20,8 +20,8 @@ import numpy as np
 
 from swarm.core.config import Scenario
 from swarm.core.errors import DecodeError, RuntimeFailure, SwarmError
-from swarm.core.messages import AgentReport, CommandBatch, CommandReport, RunConfig, StateMsg
-from swarm.runtime.agent_node import AgentNode, GroupCore, Outputs, node_from_config
+from swarm.core.messages import AgentReport, CommandBatch, CommandReport, RunConfig, StateBatch, StateMsg
+from swarm.runtime.agent_node import AgentNode, GroupCore, Outputs, first_listen, node_from_config
 from swarm.runtime.lifecycle import die_with_parent, parent_alive, until_signal
 from swarm.wire import codec
 from swarm.wire.codec import resolve_config
@@ -222,6 +222,8 @@ class AgentShell:
         elif kind == "neighbors":
             node.on_neighbors(msg)
         elif kind == "tick":
+            if (msg.lost or msg.rejoining) and self.group is not None:
+                self.group.states_per_uav()  # who listens to whom changes from now on
             if node.uav in msg.lost and node.steps == 0:
                 # a restarted process ([[faults.process]]) before the world takes it back
                 node.on_tick(msg)
@@ -303,21 +305,27 @@ class AgentShell:
             self._first_step = mark
         self._last_step = mark
 
-    def _publish(self, out: Outputs) -> None:
-        """State first (followers wait for it), stamped with the wall clock at publish."""
-        self._publish_state(out.state)
+    def _publish(self, out: Outputs, batch: bool = True) -> None:
+        """State first (followers wait for it), stamped with the wall clock at publish
+        (``batch``: see :meth:`_publish_state`)."""
+        self._publish_state(out.state, batch)
         if self._pub_cmd is not None:
             self._pub_cmd.put(codec.encode(out.cmd))
         else:
             assert self.group is not None
             self.group.put_cmd(self, out.cmd)
 
-    def _publish_state(self, state: StateMsg) -> None:
+    def _publish_state(self, state: StateMsg, batch: bool = True) -> None:
         """Put the state, stamped with the wall clock (realtime: only while a subscriber
-        matches it), and hand it to the followers flown by this process."""
+        matches it; lockstep on the batched wire: in the process's ``states`` batch if no
+        UAV of another process listens to it, unless ``batch`` is False), and hand it to
+        the followers flown by this process."""
         state = state.stamped(time.time_ns())
         matched = self._state_matched
-        if matched is None or matched.on:
+        g = self.group
+        if batch and g is not None and g.batches_state(state.uav):
+            g.put_state(state)
+        elif matched is None or matched.on:
             self._pub_state.put(codec.encode(state))
         comp = self.composer
         if comp is not None and comp.core is not None and comp.core.handed:
@@ -332,8 +340,8 @@ class AgentShell:
             log.info("world repeated tick %d: publishing seq %d again", node.tick.seq if node.tick
                      else -1, node.last.cmd.seq)
             if node.prev_state is not None:  # a follower may lack this one (lost in a router)
-                self._publish_state(node.prev_state)
-            self._publish(node.last)
+                self._publish_state(node.prev_state, batch=False)
+            self._publish(node.last, batch=False)
 
     def _step_lockstep(self) -> None:
         node = self.node
@@ -568,6 +576,12 @@ class GroupWire:
         self._seq = -1
         self._have: set[int] = set()
         self._dead: set[int] = set()
+        # lockstep: the states of members no UAV of another process listens to, gathered
+        # for the process's ``states`` batch (put before the commands: the world's stale
+        # ledger takes a state of tick k before the command of tick k)
+        self._pub_states: Any = None
+        self._outside: frozenset[int] = frozenset()  # members another process listens to
+        self._states: list[StateMsg] = []
 
     def attach(self, cfg: RunConfig, node: AgentNode) -> None:
         """Join the run's batched wire (once per process; every agent's token comes after)."""
@@ -583,11 +597,37 @@ class GroupWire:
         self.period_s = 1.0 / node.s.control.rate_hz
         keys = self.mesh.keys
         self._pub = self.mesh.publisher(keys.group(self.gid, "cmds"), reliable=lockstep)
+        if lockstep:  # states no other process listens to: one batch a tick
+            f, mine = node.f, set(self.group)
+            self._outside = frozenset(u for j in range(f.n) if int(f.ids[j]) not in mine
+                                      for u in first_listen(node.s, f, j) if u in mine)
+            self._pub_states = self.mesh.publisher(keys.group(self.gid, "states"), reliable=True)
         if lockstep:
             self.mesh.subscribe_timed(keys.group(self.gid, "poses"), self.on_data, every=True)
         else:  # read at each member's control period
             self.mesh.subscribe_polled(keys.group(self.gid, "poses"), self.on_data, timed=True)
         log.info("batched wire: group %s", self.gid)
+
+    def batches_state(self, uav: int) -> bool:
+        """Lockstep: ``uav``'s state goes in the process's ``states`` batch (no UAV of
+        another process listens to it, and none has been lost or rejoining yet)."""
+        return self._pub_states is not None and uav not in self._outside
+
+    def states_per_uav(self) -> None:
+        """A UAV is lost or rejoining: from now on every state goes on its own key (whom
+        another process's agent listens to changes with each re-parenting)."""
+        if self._pub_states is not None:
+            self._put_states()
+            self._pub_states = None
+            log.info("batched wire: the states on their own keys from now on (a UAV lost or rejoining)")
+
+    def put_state(self, state: StateMsg) -> None:
+        self._states.append(state)
+
+    def _put_states(self) -> None:
+        states, self._states = self._states, []
+        if states and self._pub_states is not None:
+            self._pub_states.put(codec.encode(StateBatch(states[0].seq, states[0].t_s, tuple(states))))
 
     def _first(self) -> AgentShell:
         return self.shells[self.group[0]] if self.group else next(iter(self.shells.values()))
@@ -650,6 +690,7 @@ class GroupWire:
             self._timer = None
         cmds = tuple(self._latest[u] for u in self.group if u in self._latest and u in self._fresh)
         self._fresh.clear()
+        self._put_states()
         if not self.lockstep:
             self._dead = self._not_live()  # once a period
         if cmds and self._pub is not None:

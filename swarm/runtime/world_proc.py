@@ -109,6 +109,10 @@ class WorldShell:
         if kind == "cmds":  # one agent process's commands: each as its uav/<id>/cmd would be
             self._poke(node.on_cmd_columns(msg, now=self.loop.time()))
             return
+        if kind == "states":  # a process's states (the stale ledger): each as on uav/<id>/state
+            now = self.loop.time()
+            self._poke(any([node.on_message("state", st, now=now) for st in msg.states]))
+            return
         self._poke(node.on_message(kind, msg, now=self.loop.time()))
 
     def on_alive(self, key: str, alive: bool) -> None:

@@ -37,6 +37,7 @@ from swarm.core.messages import (
     ObstaclesMsg,
     PoseBatch,
     RunConfig,
+    StateBatch,
     StateMsg,
     TickMsg,
     WorldPose,
@@ -46,7 +47,7 @@ from swarm.core.obstacles import MAX_PATH_POINTS, MAX_VERTICES, path_problem, po
 
 SCHEMA_VERSION = 7  # 3: neighbors, cmd.safety; 4: obstacle motion, tick.rejoining; 5: batched wire;
 # 6: the faults reply's link counters have `stalled` (head-of-line stalls); 7: a batch's poses
-# and commands as columns
+# and commands as columns, and the lockstep `states` batch
 MAX_ITEMS = 4096  # longest list (obstacles, ids, samples) accepted
 UINT_MAX = 2**31 - 1  # every integer field (ids, ticks, counts) at most this
 UINT63_MAX = 2**63 - 1  # the wall clock (ns) at most this
@@ -57,7 +58,7 @@ MAX_ABS = 1e9  # every float at most this in magnitude (m, rad, s, m/s, ...)
 MAX_BYTES = {"state": 2048, "cmd": 2048, "pose": 2048, "obstacles": 1 << 19, "tick": 1 << 16,
              "neighbors": 1 << 18,
              "report": 1 << 17, "config": 1 << 19, "faults": 1 << 19,
-             "poses": 1 << 23, "cmds": 1 << 21}
+             "poses": 1 << 23, "cmds": 1 << 21, "states": 1 << 21}
 WIRES = ("per-uav", "batched")
 MAX_GROUP = 1024  # UAVs of one agent process on the batched wire
 MAX_PAYLOAD_BYTES = max(MAX_BYTES.values())
@@ -66,7 +67,7 @@ _MODES = frozenset(int(m) for m in Mode)
 
 
 Message = (StateMsg | CommandReport | WorldPose | ObstaclesMsg | NeighborsMsg | TickMsg | AgentReport
-           | RunConfig | PoseBatch | CommandBatch)
+           | RunConfig | PoseBatch | CommandBatch | StateBatch)
 
 # ------------------------------------------------------------------ field checks
 Check = Callable[[str, str, Any], Any]
@@ -342,9 +343,11 @@ _SPECS: dict[str, tuple[type, tuple[tuple[str, Check], ...]]] = {
                            ("groups", _groups))),
 }
 _POSE_ENTRIES, _NB_ENTRIES, _CMD_ENTRIES = _columns("pose"), _entries("neighbors"), _columns("cmd")
+_STATE_ENTRIES = _columns("state")
 _SPECS["poses"] = (PoseBatch, (("seq", _uint), ("t_s", _float), ("poses", _POSE_ENTRIES),
                                ("neighbors", _NB_ENTRIES)))
 _SPECS["cmds"] = (CommandBatch, (("seq", _uint), ("t_s", _float), ("cmds", _CMD_ENTRIES)))
+_SPECS["states"] = (StateBatch, (("seq", _uint), ("t_s", _float), ("states", _STATE_ENTRIES)))
 KINDS: tuple[str, ...] = tuple(_SPECS)
 _KIND_OF: dict[type, str] = {cls: k for k, (cls, _) in _SPECS.items()}
 _NAMES = {k: frozenset(n for n, _ in fs) | {"v", "kind"} for k, (_, fs) in _SPECS.items()}
@@ -382,10 +385,11 @@ _ENC: dict[Check, Callable[[Any], Any]] = {
 # made of its entries' own: filled in below)
 _ENC_OF: dict[type, tuple[tuple[str, Callable[[Any], Any]], ...]] = {
     cls: tuple((name, _ENC[check]) for name, check in fs) for cls, fs in _SPECS.values()
-    if cls not in (PoseBatch, CommandBatch)}
+    if cls not in (PoseBatch, CommandBatch, StateBatch)}
 _ENC[_POSE_ENTRIES], _ENC[_CMD_ENTRIES] = _enc_columns("pose"), _enc_columns("cmd")
+_ENC[_STATE_ENTRIES] = _enc_columns("state")
 _ENC_OF.update({cls: tuple((name, _ENC[check]) for name, check in fs)
-                for cls, fs in _SPECS.values() if cls in (PoseBatch, CommandBatch)})
+                for cls, fs in _SPECS.values() if cls in (PoseBatch, CommandBatch, StateBatch)})
 
 
 def _entry(msg: Message) -> dict[str, Any]:
@@ -569,7 +573,7 @@ def _check_neighbors(m: dict[str, Any], kind: str = "neighbors", prefix: str = "
                               f"got {len(m[name])}")
 
 
-BATCH_KINDS = frozenset({"poses", "cmds"})
+BATCH_KINDS = frozenset({"poses", "cmds", "states"})
 
 
 def _check_batch(kind: str, m: dict[str, Any], group: tuple[int, ...] | None) -> None:
@@ -579,7 +583,7 @@ def _check_batch(kind: str, m: dict[str, Any], group: tuple[int, ...] | None) ->
         raise DecodeError(kind, "key", "a batch needs the group of its key")
     members = set(group)
     k = m["seq"]
-    for name in ("poses", "neighbors") if kind == "poses" else ("cmds",):
+    for name in ("poses", "neighbors") if kind == "poses" else (kind,):
         v = m[name]
         if type(v) is dict:  # checked columns (decode(..., columns=True))
             uavs, seqs = v["uav"], v["seq"]
@@ -588,8 +592,9 @@ def _check_batch(kind: str, m: dict[str, Any], group: tuple[int, ...] | None) ->
         distinct = set(uavs)
         # poses are of the batch's tick; commands of at most it (realtime agents step on
         # their own clocks, each on its newest pose)
+        # (a process's states: those of one lockstep tick, as its poses)
         if (len(distinct) == len(uavs) and distinct <= members
-                and (all(q == k for q in seqs) if kind == "poses" else max(seqs, default=k) <= k)):
+                and (all(q == k for q in seqs) if kind != "cmds" else max(seqs, default=k) <= k)):
             continue
         seen: set[int] = set()
         for j, (u, q) in enumerate(zip(uavs, seqs, strict=True)):  # which one is wrong
@@ -598,7 +603,7 @@ def _check_batch(kind: str, m: dict[str, Any], group: tuple[int, ...] | None) ->
             if u in seen:
                 raise DecodeError(kind, _at(name, j, "uav"), f"{u} appears twice")
             seen.add(u)
-            if q != k if kind == "poses" else q > k:
+            if q != k if kind != "cmds" else q > k:
                 raise DecodeError(kind, _at(name, j, "seq"), f"{q} in a batch of tick {k}")
 
 

@@ -57,7 +57,7 @@ _ALL = ["put", "delete", "declare_subscriber", "query", "reply", "declare_querya
 # the router drops larger samples before forwarding them (decoders check again)
 SIZE_LIMITS = {"uav/*/state": 2048, "uav/*/cmd": 2048, "uav/*/pose": 2048,
                "uav/*/obstacles": 1 << 19, "uav/*/neighbors": 1 << 18, "uav/*/report": 1 << 17, "world/tick": 1 << 16,
-               "group/*/poses": 1 << 23, "group/*/cmds": 1 << 21}
+               "group/*/poses": 1 << 23, "group/*/cmds": 1 << 21, "group/*/states": 1 << 21}
 
 
 def uav_role(uid: int) -> str:
@@ -162,7 +162,7 @@ def acl(ids: Sequence[int], run: str = ALL_RUNS, groups: Sequence[Sequence[int]]
         r = uav_role(u)
         rules += [
             _rule(f"{r}-put", ["put"], [f"{p}/uav/{u}/state", f"{p}/uav/{u}/cmd", f"{p}/uav/{u}/report",
-                                        f"{p}/group/{u}/cmds"]),
+                                        f"{p}/group/{u}/cmds", f"{p}/group/{u}/states"]),
             _rule(f"{r}-token", ["liveliness_token"], [f"{p}/alive/uav/{u}"]),
             _rule(f"{r}-own", ["declare_subscriber"], [f"{p}/uav/{u}/pose", f"{p}/uav/{u}/obstacles",
                                                                f"{p}/uav/{u}/neighbors", f"{p}/group/{u}/poses"]),
@@ -176,7 +176,7 @@ def acl(ids: Sequence[int], run: str = ALL_RUNS, groups: Sequence[Sequence[int]]
         own = [f"{uav_role(u)}-{what}" for u in g for what in ("put", "token", "own", "faults")]
         r = group_role(g)
         gid = r.removeprefix("uavs-")  # the batched wire's key of this group
-        rules += [_rule(f"{r}-batch-put", ["put"], [f"{p}/group/{gid}/cmds"]),
+        rules += [_rule(f"{r}-batch-put", ["put"], [f"{p}/group/{gid}/cmds", f"{p}/group/{gid}/states"]),
                   _rule(f"{r}-batch-own", ["declare_subscriber"], [f"{p}/group/{gid}/poses"])]
         policies.append({"id": r, "rules": ["receive", "uav-read", "uav-watch", "uav-ask", *own,
                                             f"{r}-batch-put", f"{r}-batch-own"],
