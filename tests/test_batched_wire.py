@@ -21,6 +21,7 @@ from test_runtime import inprocess_timeseries, metrics, swarm_run
 from test_security import K, Sink, until_heard
 from timeseries_util import assert_same_timeseries
 
+from swarm.core.config import load_scenario
 from swarm.core.errors import DecodeError
 from swarm.core.messages import (
     CommandBatch,
@@ -31,6 +32,7 @@ from swarm.core.messages import (
     StateMsg,
     WorldPose,
 )
+from swarm.engines.inproc import run_inprocess
 from swarm.wire import codec
 from swarm.wire.keys import acl
 from swarm.wire.transport import Keys, open_session
@@ -199,6 +201,10 @@ def test_lockstep_batched_equals_the_inprocess_engine(sets: list[str], tmp_path:
     logs = {p.name: p.read_text() for p in (out / "logs").iterdir()}
     assert "batched wire: group 1-3" in logs["agents-1-3.log"]
     assert "batched wire: group 7" in logs["agent-7.log"]
+    if sets[1:]:  # the world's stale ledger read the states batches as the states on their own keys
+        ref_extra = run_inprocess(load_scenario("hex-straight", sets)).extra
+        for k in ("events", "faults", "lost_messages", "stale_fraction", "stale_time_s"):
+            assert m[k] == ref_extra[k], k
 
 
 @pytest.mark.slow
