@@ -86,11 +86,8 @@ class FakeBus:
                 sel = sorted(index[u] for u in g if index[u] in sent)
                 if not sel:
                     continue
-                poses = msg.poses(self.world.ids, sel)
-                cols = {"uav": [q.uav for q in poses], "x_m": [q.x_m for q in poses], "y_m": [q.y_m for q in poses],
-                        "psi_rad": [q.psi_rad for q in poses], "obstacles_seq": [q.obstacles_seq for q in poses]}
-                wire = codec.encode_poses(msg.seq, msg.t_s, cols)
-                assert wire == codec.encode(PoseBatch(msg.seq, msg.t_s, poses))
+                wire = codec.encode_poses(msg.seq, msg.t_s, msg.columns(self.world.ids, sel))
+                assert wire == codec.encode(PoseBatch(msg.seq, msg.t_s, msg.poses(self.world.ids, sel)))
                 for q in codec.decode("poses", wire, group=g).poses:
                     self.sent.append(q)
                     if q.uav in self.nodes:

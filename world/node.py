@@ -96,6 +96,14 @@ class PoseRows:
         return tuple(WorldPose(int(ids[i]), k, t, p[i][0], p[i][1], psi[i], obs[i])
                      for i in (self.rows if rows is None else rows))
 
+    def columns(self, ids: Sequence[int], rows: Sequence[int]) -> dict[str, list[Any]]:
+        """The poses of ``rows`` as the columns of a ``poses`` batch
+        (:func:`swarm.wire.codec.encode_poses`), no message made per pose."""
+        p, psi, obs = self.p, self.psi, self.obstacles_seq
+        return {"uav": [int(ids[i]) for i in rows], "x_m": [p[i][0] for i in rows],
+                "y_m": [p[i][1] for i in rows], "psi_rad": [psi[i] for i in rows],
+                "obstacles_seq": [int(obs[i]) for i in rows]}
+
 
 @dataclass(frozen=True)
 class AskLauncher:

@@ -597,12 +597,12 @@ class GroupWire:
         self.period_s = 1.0 / node.s.control.rate_hz
         keys = self.mesh.keys
         self._pub = self.mesh.publisher(keys.group(self.gid, "cmds"), reliable=lockstep)
-        if lockstep:  # states no other process listens to: one batch a tick
+        if lockstep:
+            # the states no other process listens to: one batch a tick
             f, mine = node.f, set(self.group)
             self._outside = frozenset(u for j in range(f.n) if int(f.ids[j]) not in mine
                                       for u in first_listen(node.s, f, j) if u in mine)
             self._pub_states = self.mesh.publisher(keys.group(self.gid, "states"), reliable=True)
-        if lockstep:
             self.mesh.subscribe_timed(keys.group(self.gid, "poses"), self.on_data, every=True)
         else:  # read at each member's control period
             self.mesh.subscribe_polled(keys.group(self.gid, "poses"), self.on_data, timed=True)

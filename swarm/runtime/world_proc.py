@@ -26,7 +26,7 @@ from typing import Any
 from swarm.core.config import Scenario
 from swarm.core.enums import Engine
 from swarm.core.errors import ConfigError, DecodeError, OutputError, RuntimeFailure
-from swarm.core.messages import NeighborsMsg, ObstaclesMsg, PoseBatch, TickMsg, WorldPose
+from swarm.core.messages import NeighborsMsg, ObstaclesMsg, TickMsg, WorldPose
 from swarm.output.rundir import write_run_dir
 from swarm.runtime.lifecycle import die_with_parent, until_signal
 from swarm.wire import codec
@@ -75,13 +75,14 @@ class WorldShell:
         self._pub_nb = ({u: mesh.publisher(self.keys.neighbors(u), reliable=lockstep) for u in per_uav}
                         if s.safety.enabled else {})
         self._pub_tick = mesh.publisher(self.keys.tick, reliable=True)
-        # the batched wire (docs/PROTOCOL.md, "Batched wire"): the node's per-UAV poses and
-        # neighbours of a tick go out as one message per agent process, before the tick
+        # the batched wire (docs/PROTOCOL.md, "Batched wire"): the node's poses (its
+        # PoseRows) and neighbours of a tick go out as one message per agent process, before
+        # the tick
         self.groups = opts.groups
         self._group_of = {u: codec.group_key(g) for g in opts.groups for u in g} if self.batched else {}
         self._pub_group = {gid: mesh.publisher(self.keys.group(gid, "poses"), reliable=lockstep)
                            for gid in dict.fromkeys(self._group_of.values())}
-        self._batch: dict[str, tuple[list[WorldPose], list[NeighborsMsg]]] = {}
+        self._nbs: dict[str, list[NeighborsMsg]] = {}  # the tick's neighbours, by group
         # each group's formation indices, in formation order (the order of its batch's poses)
         index = self.node.index
         self._group_rows = ({codec.group_key(g): sorted(index[u] for u in g) for g in opts.groups}
@@ -142,16 +143,13 @@ class WorldShell:
             m = a.msg
             if isinstance(m, PoseRows):
                 self._rows = m
-            elif isinstance(m, WorldPose):
-                if self.batched:
-                    self._batch.setdefault(self._group_of[m.uav], ([], []))[0].append(m)
-                else:
-                    self._pub_pose[m.uav].put(codec.encode(m))
+            elif isinstance(m, WorldPose):  # the per-UAV wire (batched: PoseRows)
+                self._pub_pose[m.uav].put(codec.encode(m))
             elif isinstance(m, ObstaclesMsg):
                 self._pub_obs[m.uav].put(codec.encode(m))
             elif isinstance(m, NeighborsMsg):
                 if self.batched:
-                    self._batch.setdefault(self._group_of[m.uav], ([], []))[1].append(m)
+                    self._nbs.setdefault(self._group_of[m.uav], []).append(m)
                 else:
                     self._pub_nb[m.uav].put(codec.encode(m))
             else:
@@ -159,10 +157,6 @@ class WorldShell:
                 if self._rows is not None:
                     self._put_rows(self._rows)
                     self._rows = None
-                if self._batch:
-                    for gid, (poses, nbs) in self._batch.items():
-                        self._pub_group[gid].put(codec.encode(PoseBatch(m.seq, m.t_s, tuple(poses), tuple(nbs))))
-                    self._batch = {}
                 self._pub_tick.put(codec.encode(m))
         elif isinstance(a, AskLauncher):
             self._background(self._ask_launcher(a))
@@ -172,20 +166,17 @@ class WorldShell:
     def _put_rows(self, r: PoseRows) -> None:
         """The tick's poses (and the neighbours gathered for it) as one batch per group
         that has any, its columns read from the world's rows (docs/PROTOCOL.md, "Batched
-        wire"); a group with neighbours only is left to the batches of messages."""
-        ids, p, psi, obs = self.node.ids, r.p, r.psi, r.obstacles_seq
+        wire"). The node sends a UAV's neighbours only with its pose: none is left over."""
+        ids = self.node.ids
         sent = [False] * len(ids)
         for i in r.rows:
             sent[i] = True
         for gid, rows in self._group_rows.items():
             sel = [i for i in rows if sent[i]]
-            if not sel:
-                continue
-            nbs = self._batch.pop(gid, ([], []))[1]
-            cols = {"uav": [int(ids[i]) for i in sel], "x_m": [p[i][0] for i in sel],
-                    "y_m": [p[i][1] for i in sel], "psi_rad": [psi[i] for i in sel],
-                    "obstacles_seq": [int(obs[i]) for i in sel]}
-            self._pub_group[gid].put(codec.encode_poses(r.seq, r.t_s, cols, nbs))
+            if sel:
+                self._pub_group[gid].put(codec.encode_poses(r.seq, r.t_s, r.columns(ids, sel),
+                                                            self._nbs.pop(gid, [])))
+        assert not self._nbs, f"neighbours without a pose: {sorted(self._nbs)}"
 
     def _background(self, coro: Any) -> None:
         task = self.loop.create_task(coro)

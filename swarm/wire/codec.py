@@ -248,11 +248,15 @@ def _columns(entry_kind: str) -> Check:
     taken at once; else each value goes through its field's check, which names the
     column and the index (``<name>.<field>[<j>]``)."""
     def check(kind: str, name: str, v: Any) -> tuple[Any, ...]:
-        cols = _column_values(entry_kind, kind, name, v)
-        make, names = _MAKE[entry_kind], list(cols)
-        return tuple(make(dict(zip(names, row, strict=True))) for row in zip(*cols.values(), strict=True))
+        return _entries_of(entry_kind, _column_values(entry_kind, kind, name, v))
     _COLUMN_KINDS[check] = entry_kind
     return check
+
+
+def _entries_of(entry_kind: str, cols: dict[str, list[Any]]) -> tuple[Any, ...]:
+    """The messages of ``entry_kind`` whose fields are the checked columns ``cols``."""
+    make, names = _MAKE[entry_kind], list(cols)
+    return tuple(make(dict(zip(names, row, strict=True))) for row in zip(*cols.values(), strict=True))
 
 
 _COLUMN_KINDS: dict[Check, str] = {}  # a batch field's column check -> its entries' kind
@@ -380,16 +384,12 @@ _ENC: dict[Check, Callable[[Any], Any]] = {
     _obstacles: lambda v: [_enc_obstacle(o) for o in v],
     _wire: str, _groups: lambda v: [[int(x) for x in g] for g in v],
     _NB_ENTRIES: lambda v: [_entry(m) for m in v],
+    # a batch's columns, by its entries' own encoders (read from _ENC_OF when called)
+    _POSE_ENTRIES: _enc_columns("pose"), _CMD_ENTRIES: _enc_columns("cmd"), _STATE_ENTRIES: _enc_columns("state"),
 }
-# per message type, each field's name and encoder, in wire order (a batch's columns are
-# made of its entries' own: filled in below)
+# per message type, each field's name and encoder, in wire order
 _ENC_OF: dict[type, tuple[tuple[str, Callable[[Any], Any]], ...]] = {
-    cls: tuple((name, _ENC[check]) for name, check in fs) for cls, fs in _SPECS.values()
-    if cls not in (PoseBatch, CommandBatch, StateBatch)}
-_ENC[_POSE_ENTRIES], _ENC[_CMD_ENTRIES] = _enc_columns("pose"), _enc_columns("cmd")
-_ENC[_STATE_ENTRIES] = _enc_columns("state")
-_ENC_OF.update({cls: tuple((name, _ENC[check]) for name, check in fs)
-                for cls, fs in _SPECS.values() if cls in (PoseBatch, CommandBatch, StateBatch)})
+    cls: tuple((name, _ENC[check]) for name, check in fs) for cls, fs in _SPECS.values()}
 
 
 def _entry(msg: Message) -> dict[str, Any]:
@@ -590,9 +590,8 @@ def _check_batch(kind: str, m: dict[str, Any], group: tuple[int, ...] | None) ->
         else:
             uavs, seqs = [e.uav for e in v], [e.seq for e in v]
         distinct = set(uavs)
-        # poses are of the batch's tick; commands of at most it (realtime agents step on
-        # their own clocks, each on its newest pose)
-        # (a process's states: those of one lockstep tick, as its poses)
+        # poses and a process's states are of the batch's tick; commands of at most it
+        # (realtime agents step on their own clocks, each on its newest pose)
         if (len(distinct) == len(uavs) and distinct <= members
                 and (all(q == k for q in seqs) if kind != "cmds" else max(seqs, default=k) <= k)):
             continue
@@ -627,8 +626,7 @@ class CommandColumns:
         return len(self.cols["uav"])
 
     def entries(self) -> tuple[CommandReport, ...]:
-        make, names = _MAKE["cmd"], list(self.cols)
-        return tuple(make(dict(zip(names, row, strict=True))) for row in zip(*self.cols.values(), strict=True))
+        return _entries_of("cmd", self.cols)
 
 
 def peek_seq(payload: bytes) -> int | None:
