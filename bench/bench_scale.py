@@ -116,7 +116,7 @@ def plot(rows: list[dict[str, Any]], inproc: dict[int, float]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 5.6))
+    fig, ax = plt.subplots(figsize=(8.5, 6.2))
     def batched(r: dict[str, Any]) -> bool:
         return r.get("wire", "per-uav") == "batched"
 
@@ -131,6 +131,15 @@ def plot(rows: list[dict[str, Any]], inproc: dict[int, float]) -> None:
     if inproc:
         ax.plot(*zip(*sorted(inproc.items()), strict=True), "d-", color="tab:green",
                 label="bearing-swarm in-process engine (one process, no wire)")
+    floor = ROOT / "bench" / "results" / "lockstep_floor.json"  # bench_lockstep_floor.py
+    if floor.is_file():
+        summary = json.loads(floor.read_text())["summary"]
+        for label, pick, colour in (("one process per UAV", lambda r: r["k"] == 1, "tab:blue"),
+                                    ("composed, batched wire", lambda r: r["k"] > 1, "tab:purple")):
+            pts = sorted((r["n"], r["floor"]["rtf"]) for r in summary if pick(r))
+            if pts:
+                ax.plot(*zip(*pts, strict=True), "x:", color=colour, mfc="none",
+                        label=f"floor: bare zenoh-python, {label}")
     for (label, pts), style in zip(PEERS.items(), ("^--", "v:"), strict=True):
         ax.plot(*zip(*pts, strict=True), style, color="grey", label=f"{label} (published)")
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
