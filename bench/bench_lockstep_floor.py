@@ -53,38 +53,51 @@ DT_S = 0.02
 # batch of seven: poses 394, states 525, commands 606, i.e. about 57, 75 and 87 an entry)
 SIZE = {"tick": 55, "pose": 95, "state": 124, "cmd": 152, "poses": 57, "states": 75, "cmds": 87}
 
-# one process: its UAVs and, per UAV, whom it listens to (per-uav), or its group (batched)
-BARE_AGENT = r"""
-import asyncio, collections, json, struct, sys, threading
+# what both bare processes share: the session, the padding, the runtime's receive path
+PRELUDE = r"""
+import asyncio, collections, json, os, struct, sys, threading, time
 import zenoh
 ep, spec = sys.argv[1], json.loads(sys.argv[2])
-SIZE = spec["size"]; uavs = spec["uavs"]; listens = {int(k): v for k, v in spec["listens"].items()}
-g = spec["group"]; batched = spec["batched"]
+SIZE = spec["size"]; batched = spec["batched"]
 
 def pad(seq, n):
     return struct.pack("<I", seq) + bytes(max(0, n - 4))
 
-async def main():
-    loop = asyncio.get_running_loop()
+def session():
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"'); conf.insert_json5("connect/endpoints", json.dumps([ep]))
     conf.insert_json5("scouting/multicast/enabled", "false"); conf.insert_json5("scouting/gossip/enabled", "false")
-    s = zenoh.open(conf)
+    return zenoh.open(conf)
+
+def inbox(loop, handle):
+    # a zenoh callback handing each sample to handle(key, raw) on the loop, as
+    # swarm.wire.transport.Inbox does: copy, queue, one wake-up for what waits
     q, lock, armed = collections.deque(), threading.Lock(), [False]
-    done = asyncio.Event()
-    tick = [-1]; pose = {}; got = collections.defaultdict(lambda: -1); stepped = {u: -1 for u in uavs}
-    def cb(smp):  # as swarm.wire.transport.Inbox: copy, queue, one wake-up
+    def drain():
+        with lock:
+            items = list(q); q.clear(); armed[0] = False
+        for key, raw in items:
+            handle(key, raw)
+    def cb(smp):
         item = (str(smp.key_expr), smp.payload.to_bytes())
         with lock:
             q.append(item)
             if not armed[0]:
                 armed[0] = True
                 loop.call_soon_threadsafe(drain)
-    def drain():
-        with lock:
-            items = list(q); q.clear(); armed[0] = False
-        for key, raw in items:
-            on(key, raw)
+    return cb
+"""
+
+# one process: its UAVs and, per UAV, whom it listens to (per-uav), or its group (batched)
+BARE_AGENT = PRELUDE + r"""
+uavs = spec["uavs"]; listens = {int(k): v for k, v in spec["listens"].items()}; g = spec["group"]
+
+async def main():
+    loop = asyncio.get_running_loop()
+    s = session()
+    done = asyncio.Event()
+    tick = [-1]; pose = {}; got = collections.defaultdict(lambda: -1); stepped = {u: -1 for u in uavs}
+    cb = inbox(loop, lambda key, raw: on(key, raw))
     pub = {}
     def P(key):
         if key not in pub:
@@ -135,37 +148,15 @@ async def main():
 asyncio.run(main())
 """
 
-BARE_WORLD = r"""
-import asyncio, collections, json, os, struct, sys, threading, time
-import zenoh
-ep, spec = sys.argv[1], json.loads(sys.argv[2])
-SIZE = spec["size"]; groups = spec["groups"]; batched = spec["batched"]; ticks = spec["ticks"]
-uavs = [u for g in groups for u in g]
-
-def pad(seq, n):
-    return struct.pack("<I", seq) + bytes(max(0, n - 4))
+BARE_WORLD = PRELUDE + r"""
+groups = spec["groups"]; ticks = spec["ticks"]; uavs = [u for g in groups for u in g]
 
 async def main():
     loop = asyncio.get_running_loop()
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"'); conf.insert_json5("connect/endpoints", json.dumps([ep]))
-    conf.insert_json5("scouting/multicast/enabled", "false"); conf.insert_json5("scouting/gossip/enabled", "false")
-    s = zenoh.open(conf)
-    q, lock, armed = collections.deque(), threading.Lock(), [False]
+    s = session()
     up = set(); ready = asyncio.Event(); finished = asyncio.Event()
     k = [0]; cmds = [0]; want = len(groups) if batched else len(uavs)
-    def cb(smp):
-        item = (str(smp.key_expr), smp.payload.to_bytes())
-        with lock:
-            q.append(item)
-            if not armed[0]:
-                armed[0] = True
-                loop.call_soon_threadsafe(drain)
-    def drain():
-        with lock:
-            items = list(q); q.clear(); armed[0] = False
-        for key, raw in items:
-            on(key, raw)
+    cb = inbox(loop, lambda key, raw: on(key, raw))
     def alive(smp):
         up.add(str(smp.key_expr))
         if len(up) == len(groups):
