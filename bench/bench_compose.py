@@ -35,7 +35,7 @@ import psutil
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.bench_runtime import env  # noqa: E402
+from bench.bench_runtime import commit, env  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "compose.json"
 
@@ -103,15 +103,6 @@ def one(tmp: Path, n: int, k: int, seconds: float, wire: str = "per-uav", rx: st
             "verdict": m["verdict"]["status"], "wall_s": round(wall, 1)}
 
 
-def _commit() -> str:
-    """The commit measured (``git describe``; '-dirty' with uncommitted changes)."""
-    try:
-        return subprocess.run(["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True,
-                              text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return ""
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--cases", default="21:1,21:7,21:21,51:17,51:51,101:25,101:25:b",
@@ -140,7 +131,7 @@ def main() -> int:
                 print(rows[-1], flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps({"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "cpus": os.cpu_count(),
-                                   "commit": _commit(), "rows": rows}, indent=2) + "\n")
+                                   "commit": commit(), "rows": rows}, indent=2) + "\n")
     print()
     print("| UAVs | UAVs per process | wire | receive | timer | processes | deadlines met | agent CPU per UAV | "
           "RSS per process / per UAV | world CPU | router CPU | world late ticks | "

@@ -48,6 +48,13 @@ def env() -> dict[str, str]:
     return e
 
 
+def commit() -> str:
+    """The commit measured, short (``+`` if the tracked files differ from it)."""
+    def git(*a: str) -> str:
+        return subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    return git("rev-parse", "--short", "HEAD") + ("+" if git("status", "--porcelain", "--untracked-files=no") else "")
+
+
 def pct(xs: list[float], q: float) -> float:
     s = sorted(xs)
     if not s:

@@ -35,7 +35,7 @@ import psutil
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.bench_runtime import env  # noqa: E402
+from bench.bench_runtime import commit, env  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "scale.json"
 FIGURE = ROOT / "docs" / "img" / "rtf_vs_n.png"
@@ -50,13 +50,6 @@ def _stamp(line: str, day: dt.date) -> float:
     """The wall clock of a log line ``HH:MM:SS.mmm ...`` on ``day``, s since the epoch."""
     t = dt.datetime.strptime(line[:12], "%H:%M:%S.%f").time()
     return dt.datetime.combine(day, t).timestamp()
-
-
-def _commit() -> str:
-    """The commit measured (``+`` if the work tree differs from it)."""
-    def git(*a: str) -> str:
-        return subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-    return git("rev-parse", "--short", "HEAD") + ("+" if git("status", "--porcelain", "--untracked-files=no") else "")
 
 
 def one(tmp: Path, n: int, k: int, duration: float, wire: str = "per-uav") -> dict[str, Any]:
@@ -92,7 +85,7 @@ def one(tmp: Path, n: int, k: int, duration: float, wire: str = "per-uav") -> di
             "rtf": round(duration / max(rt["wall_s"], 1e-9), 3), "wall_s": rt["wall_s"],
             "startup_s": round(up - t0, 2) if up else None, "shutdown_s": round(t_exit - last, 2) if last else None,
             "reports": len(rt["agents"]), "left_behind": len(left), "verdict": m["verdict"]["status"],
-            "measured": time.strftime("%Y-%m-%d"), "commit": _commit()}
+            "measured": time.strftime("%Y-%m-%d"), "commit": commit()}
 
 
 def inproc_rtf(n: int, duration: float) -> float:
