@@ -44,7 +44,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.bench_runtime import env  # noqa: E402
+from bench.bench_runtime import commit, env  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "lockstep_floor.json"
 DT_S = 0.02
@@ -174,8 +174,6 @@ async def main():
         else:
             for p in pposes: p.put(pad(k[0], SIZE["pose"]))
     def on(key, raw):
-        if not key.endswith(("/cmd", "/cmds")):
-            return  # states: taken, as the world's stale ledger does
         if struct.unpack_from("<I", raw)[0] != k[0]:
             return
         cmds[0] += 1
@@ -186,7 +184,9 @@ async def main():
                 finished.set()
             else:
                 send()
-    subs = [s.declare_subscriber("floor/**", cb),
+    # what the world takes in without a [faults] table: the commands, from the agents only
+    remote = zenoh.Locality.REMOTE
+    subs = [s.declare_subscriber("floor/group/*/cmds" if batched else "floor/uav/*/cmd", cb, allowed_origin=remote),
             s.liveliness().declare_subscriber("floor/alive/*", alive, history=True)]
     await ready.wait()
     t0, c0 = time.perf_counter(), os.times()
@@ -308,9 +308,7 @@ def main() -> int:
               f"({min(r['rtf'] for r in s):.1f}-{max(r['rtf'] for r in s):.1f}) | "
               f"{med['swarm']['rtf'] / med['floor']['rtf']:.2f} | {med['floor']['ms_per_tick']:.2f} | "
               f"{med['swarm']['ms_per_tick']:.2f} | {med['floor']['world_cpu_ms_per_tick']:.2f} ms |")
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                            text=True).stdout.strip()
-    RESULTS.write_text(json.dumps({"commit": commit, "date": time.strftime("%Y-%m-%d"), "rows": rows,
+    RESULTS.write_text(json.dumps({"commit": commit(), "date": time.strftime("%Y-%m-%d"), "rows": rows,
                                    "summary": summary}, indent=1) + "\n")
     return 0 if all(math.isfinite(r["rtf"]) for r in rows) else 1
 
