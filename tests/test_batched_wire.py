@@ -120,6 +120,20 @@ def test_a_states_batch_round_trips_and_names_a_bad_value() -> None:
         assert e.value.field == field, e.value
 
 
+def test_batches_encoded_from_columns_are_the_bytes_of_their_messages() -> None:
+    """A composed lockstep process puts its step's commands and states from columns
+    (codec.encode_columns): byte for byte what encoding the batch of messages gives."""
+    states = (StateMsg(3, 7, 0.14, 1.0, -2.0, 0.1, 0.5, 1, (), 11),
+              StateMsg(4, 7, 0.14, 4.0, -2.0, -0.0, 0.0, 2, (3, 1), 11))
+    cmds = (cmd(3), CommandReport(4, 7, 0.14, -1e-300, 0.5, -0.1, 3, 2.5, 3.0, -4.0, 2))
+    for kind, b in (("states", StateBatch(7, 0.14, states)), ("cmds", CommandBatch(7, 0.14, cmds))):
+        entries = getattr(b, kind)
+        cols = {name: [getattr(m, name) for m in entries] for name in reversed(list(vars(entries[0])))}
+        cols = {k: [list(v) for v in col] if k == "stale" else col for k, col in cols.items()}
+        assert codec.encode_columns(kind, 7, 0.14, cols) == codec.encode(b)
+        assert codec.decode(kind, codec.encode_columns(kind, 7, 0.14, cols), group=(3, 4)) == b
+
+
 def test_a_command_from_the_future_and_oversize_batches_are_refused() -> None:
     with pytest.raises(DecodeError) as e:
         codec.decode("cmds", codec.encode(CommandBatch(6, 0.12, (cmd(3, 7),))), group=(3,))

@@ -7,6 +7,7 @@ import pytest
 
 from swarm.core.config import load_scenario
 from swarm.core.messages import ObstaclesMsg, StateMsg, TickMsg, WorldPose
+from swarm.runtime.agent_node import GroupCore
 from swarm.runtime.agent_proc import AgentNode
 
 
@@ -274,3 +275,66 @@ def test_a_process_resolves_the_worlds_config_once_for_its_agents() -> None:
     with pytest.raises(DecodeError, match="ids"):
         memo.resolve(bad)  # not held: checked again
     assert memo.resolved == 2
+
+
+def _group(engine: str = "lockstep") -> tuple[list[AgentNode], GroupCore]:
+    s = load_scenario("hex-straight")
+    f = s.flight_formation
+    nodes = [AgentNode(s, f, int(u), engine=engine) for u in f.ids]
+    return nodes, GroupCore(nodes)
+
+
+def _poses(f_ids: list[int], k: int) -> list[WorldPose]:
+    return [WorldPose(u, k, round(k * 0.02, 10), -3.0 * u + 0.1 * k, 2.0 * (u % 3) - 0.05 * k, 0.01 * u, 0)
+            for u in f_ids]
+
+
+def test_a_groups_plain_tick_and_pose_batch_are_taken_as_each_member_would() -> None:
+    """A composed lockstep process takes the plain next tick and a pose batch for all its
+    members at once (GroupCore.takes_tick / takes_poses, then take_tick / take_pose): the
+    same commands and states, tick after tick, as each member's on_tick and on_pose; the
+    step's columns are each message's fields; anything else goes member by member."""
+    fast, fcore = _group()
+    slow, score = _group()
+    ids = [nd.uav for nd in fast]
+    for nodes in (fast, slow):
+        for nd in nodes:
+            nd.on_obstacles(ObstaclesMsg(nd.uav, 0, 0.0, ()))
+            nd.on_tick(TickMsg(0, 0.0))
+    for k in range(6):
+        poses = _poses(ids, k)
+        if k:
+            tick = TickMsg(k, round(k * 0.02, 10))
+            assert fcore.takes_tick(tick)
+            for nd in fast:
+                nd.take_tick(tick)
+            for nd in slow:
+                assert not nd.on_tick(tick)
+        assert fcore.takes_poses(k, tuple(poses))
+        for nd, p in zip(fast, poses, strict=True):
+            assert nd.take_pose(p)
+        for nd, p in zip(slow, poses, strict=True):
+            assert nd.on_pose(p)
+        assert fcore.ready() and score.ready()
+        a = fcore.step_lockstep()
+        b = score.step_lockstep()
+        assert a == b
+        cmds, states = fcore.step_columns(123)
+        for j, out in enumerate(a):
+            assert {name: col[j] for name, col in cmds.items()} == vars(out.cmd)
+            assert {name: col[j] for name, col in states.items()} == {**vars(out.state), "stale": list(out.state.stale),
+                                                                     "wall_ns": 123}
+    k = 6
+    assert not fcore.takes_tick(TickMsg(k, k * 0.02, lost=(3,)))
+    assert not fcore.takes_tick(TickMsg(k, k * 0.02, rejoining=(3,)))
+    assert not fcore.takes_tick(TickMsg(k - 1, (k - 1) * 0.02))  # a repeat
+    assert not fcore.takes_tick(TickMsg(k + 1, (k + 1) * 0.02))  # one skipped
+    assert not fcore.takes_tick(TickMsg(k, k * 0.02 + 1e-6))  # not its seq's time
+    assert not fcore.takes_tick(TickMsg(k, k * 0.02, done=True))
+    poses = _poses(ids, k)
+    assert not fcore.takes_poses(k + 2, tuple(_poses(ids, k + 2)))  # beyond the window
+    odd = (*poses[:-1], WorldPose(ids[-1], k, 0.0, 0.0, 0.0, 0.0, 0))
+    assert not fcore.takes_poses(k, odd)  # one stamped with another time
+    fast[3].on_tick(TickMsg(k, k * 0.02))  # one member ahead: the members hold different ticks
+    assert not fcore.takes_tick(TickMsg(k, k * 0.02))
+    assert not fcore.takes_poses(k, tuple(poses))

@@ -184,12 +184,17 @@ class AgentNode:
         # transport lost, e.g. in a router that died: waited for, the world asks again)
         self._got: dict[int, set[int]] = {}
         self.duplicates = 0  # states received twice (a world's repeat): dropped, not delivered again
-        self.prev_state: StateMsg | None = None  # lockstep: the state before :attr:`last`'s
+        # the newest step's outputs and the one's before (:attr:`last`, :attr:`prev_state`):
+        # what they are made of, and once made
+        Src = tuple[StepRows, int, WorldPose, int, tuple[int, ...]]
+        self._last_src: Src | None = None
+        self._prev_src: Src | None = None
+        self._last: Outputs | None = None
+        self._prev: StateMsg | None = None
         self._clock_s = 0.0  # realtime: the simulated time of the newest control step, s
         self._pending = DelayQueue()
         self.next_seq = 0  # lockstep: the next tick to step
         self.prev_lost: frozenset[int] = frozenset()  # lost in the newest earlier tick
-        self.last: Outputs | None = None
         self.steps = 0
         self.rejected: Counter[str] = Counter()  # mesh messages refused, by kind
         self.corrupted = 0  # copies the fault layer corrupted beyond decoding
@@ -307,8 +312,13 @@ class AgentNode:
         return True
 
     def on_pose(self, msg: WorldPose) -> bool:
+        """True if ``msg`` is admitted and now the newest pose held."""
         if not self._admit("pose", msg.seq, msg.t_s):
             return False
+        return self.take_pose(msg)
+
+    def take_pose(self, msg: WorldPose) -> bool:
+        """An admitted pose (:meth:`on_pose`): held if not older than the newest."""
         if self.pose is None or msg.seq >= self.pose.seq:
             self.pose = msg
             held = self._obstacles
@@ -371,6 +381,11 @@ class AgentNode:
             return False
         if self.tick is not None and msg.seq < self.tick.seq:
             return False
+        self.take_tick(msg)
+        return self.lockstep and not msg.done and msg.seq < self.next_seq
+
+    def take_tick(self, msg: TickMsg) -> None:
+        """An admitted, valid tick not older than the newest held (:meth:`on_tick`)."""
         if self.tick is not None and msg.seq > self.tick.seq:
             self.prev_lost = self._lost
             self.prev_rejoining = frozenset(self.tick.rejoining)
@@ -378,7 +393,6 @@ class AgentNode:
         self._lost = frozenset(msg.lost)
         if self.reparent:
             self._announce()
-        return self.lockstep and not msg.done and msg.seq < self.next_seq
 
     def on_leader_state(self, msg: StateMsg, payload: bytes | None, *, now: float) -> None:
         """THE seam: every leader state received passes here before the batch sees it.
@@ -558,23 +572,52 @@ class AgentNode:
     def _emit(self, out: StepOutput, rows: StepRows, pose: WorldPose, wall_ns: int) -> Outputs:
         """This UAV's command and state from its row of a batch's step (``rows``: the step's
         arrays as Python lists, made once for every member)."""
-        r = self.row
+        self.took_step(rows, pose, wall_ns, self.stale_of(out))
+        last = self.last
+        assert last is not None
+        return last
+
+    def stale_of(self, out: StepOutput) -> tuple[int, ...]:
+        """The ids of this UAV's leaders whose states were stale at the step ``out`` (its
+        row; formation order)."""
+        r, b = self.row, self.batch
+        if out.stale is None or not b.is_follower[r] or not out.stale[r].any():
+            return ()
+        gl = b.leader_idx[r]
+        return tuple(self.f.ids[g] for g in sorted({int(gl[j]) for j in range(2) if out.stale[r, j]}))
+
+    def took_step(self, rows: StepRows, pose: WorldPose, wall_ns: int, stale: tuple[int, ...]) -> None:
+        """A step of this UAV (its row of ``rows``, at ``pose``): its command and state are
+        made when first read (:attr:`last`, :attr:`prev_state`), not for every step: a
+        composed process puts a step's batches from its columns."""
         self.steps += 1
+        last = self._last
+        self._prev = last.state if last is not None else None
+        self._prev_src, self._last_src = self._last_src, (rows, self.row, pose, wall_ns, stale)
+        self._last = None
+
+    @property
+    def last(self) -> Outputs | None:
+        """The newest step's command and state."""
+        if self._last is None and self._last_src is not None:
+            self._last = self._outputs(*self._last_src)
+        return self._last
+
+    @property
+    def prev_state(self) -> StateMsg | None:
+        """Lockstep: the state of the step before :attr:`last`'s."""
+        if self._prev is None and self._prev_src is not None:
+            self._prev = self._outputs(*self._prev_src).state
+        return self._prev
+
+    def _outputs(self, rows: StepRows, r: int, pose: WorldPose, wall_ns: int, stale: tuple[int, ...]) -> Outputs:
         u, (tx, ty) = rows.cmd[r], rows.target[r]
         mode, a_m = rows.mode[r], rows.a_m[r]
         cmd = CommandReport(self.uav, pose.seq, pose.t_s, u[0], u[1], u[2], mode, a_m, tx, ty,
                             rows.safety[r] if rows.safety is not None else 0)
-        stale: tuple[int, ...] = ()
-        b = self.batch
-        if out.stale is not None and b.is_follower[r] and out.stale[r].any():  # formation order
-            gl = b.leader_idx[r]
-            stale = tuple(self.f.ids[g] for g in sorted({int(gl[j]) for j in range(2)
-                                                         if out.stale[r, j]}))
         state = StateMsg(self.uav, pose.seq, pose.t_s, pose.x_m, pose.y_m, pose.psi_rad, a_m, mode,
                          stale, wall_ns)
-        self.prev_state = self.last.state if self.last is not None else None
-        self.last = Outputs(cmd, state)
-        return self.last
+        return Outputs(cmd, state)
 
 
 @dataclass(frozen=True, slots=True)
@@ -617,6 +660,8 @@ class GroupCore:
         self._obs: tuple[ObstacleSet, np.ndarray | None] = (ObstacleSet.empty(), None)
         # the members' own outputs of the newest step (poses, headings, its StepOutput)
         self._last: tuple[np.ndarray, np.ndarray, StepOutput] | None = None
+        # its poses, rows and each member's stale leaders
+        self._rows: tuple[list[WorldPose], StepRows, list[tuple[int, ...]]] | None = None
         fast = FAST_HANDOVER if fast is None else fast
         intra = IntraLinks.of(self.batch, nodes) if fast and n0.lockstep else None
         if intra is not None and not all(nd.link.passes_clean(lid, nd.uav) for nd, lid in intra.pairs):
@@ -625,6 +670,45 @@ class GroupCore:
         self._count = intra is not None and not all(isinstance(nd.link, PassThrough) for nd, _ in intra.pairs)
         self.handed = False  # the newest step's states are in their followers' rows already
         self.handed_steps = 0
+
+    def _held_tick(self) -> TickMsg | None:
+        """Lockstep: the first member's newest tick if every member's newest is of its seq
+        (the one window of them all), else None."""
+        nodes = self.nodes
+        t0 = nodes[0].tick
+        if t0 is None or not nodes[0].lockstep:
+            return None
+        k = t0.seq
+        if not all(nd.tick is t0 or (nd.tick is not None and nd.tick.seq == k) for nd in nodes):
+            return None
+        return t0
+
+    def takes_tick(self, msg: TickMsg) -> bool:
+        """Lockstep: ``msg`` is the plain next tick for every member (the tick after the one
+        they all hold and the one each steps next; nobody lost or rejoining in it; not the
+        last; its time its seq's): each member's
+        :meth:`AgentNode.on_tick` would take it as :meth:`AgentNode.take_tick` does and
+        answer it as new. Anything else goes through each member's own checks."""
+        t0 = self._held_tick()
+        n0 = self.nodes[0]
+        k = msg.seq
+        if (t0 is None or k != t0.seq + 1 or msg.done or msg.lost or msg.rejoining
+                or abs(msg.t_s - k * n0.dt) > 1e-9 * max(1.0, abs(msg.t_s))):
+            return False
+        return all(nd.next_seq == k for nd in self.nodes)
+
+    def takes_poses(self, seq: int, poses: tuple[WorldPose, ...]) -> bool:
+        """Lockstep: a pose batch every member's :meth:`AgentNode.on_pose` would admit as it
+        is (one newest tick held by all, so one window; the batch's seq within it; every
+        pose stamped with its seq's time)."""
+        t0 = self._held_tick()
+        if t0 is None or not poses:
+            return False
+        n0 = self.nodes[0]
+        t = poses[0].t_s
+        if seq > t0.seq + n0.window or abs(t - seq * n0.dt) > 1e-9 * max(1.0, abs(t)):
+            return False
+        return all(p.t_s == t for p in poses)
 
     def ready(self) -> bool:
         """Lockstep: every member holds what its tick k needs (:meth:`AgentNode.lockstep_ready`)."""
@@ -665,7 +749,7 @@ class GroupCore:
         self._obs_key, self._obs = key, out
         return out
 
-    def _step(self, poses: list[WorldPose], now: float, wall_ns: int) -> list[Outputs]:
+    def _step(self, poses: list[WorldPose], now: float, wall_ns: int, outputs: bool = True) -> list[Outputs] | None:
         b = self.batch
         P, psi = np.array([[p.x_m, p.y_m] for p in poses]), np.array([p.psi_rad for p in poses])
         b.on_pose(P, psi)
@@ -677,17 +761,45 @@ class GroupCore:
         out = b.step(now=now)
         rows = StepRows.of(out)
         self._last = (P, psi, out)
-        return [nd._emit(out, rows, p, wall_ns) for nd, p in zip(self.nodes, poses, strict=True)]
+        nodes = self.nodes
+        stale = [()] * len(nodes) if out.stale is None else [nd.stale_of(out) for nd in nodes]
+        self._rows = (poses, rows, stale)
+        for nd, p, st in zip(nodes, poses, stale, strict=True):
+            nd.took_step(rows, p, wall_ns, st)
+        return [nd.last for nd in nodes] if outputs else None
 
-    def step_lockstep(self, *, wall_ns: int = 0) -> list[Outputs]:
-        """Tick k of every member (all :meth:`ready`), in formation order."""
+    def step_columns(self, wall_ns: int) -> tuple[dict[str, list[Any]], dict[str, list[Any]]]:
+        """The newest step's commands and states (the states stamped with ``wall_ns``) as
+        columns of their messages' fields, in formation order, read from the step's arrays
+        and poses: the values each member's :attr:`AgentNode.last` holds, field for field
+        (tests/test_runtime_node.py), without a message made per member."""
+        assert self._rows is not None and self._last is not None
+        poses, rows, stale = self._rows
+        out = self._last[2]
+        n = len(poses)
+        uav = [nd.uav for nd in self.nodes]
+        seq, t_s = [p.seq for p in poses], [p.t_s for p in poses]
+        cmd, target = out.cmd, out.target
+        cmds = {"uav": uav, "seq": seq, "t_s": t_s, "vx_mps": cmd[:, 0].tolist(),
+                "vy_mps": cmd[:, 1].tolist(), "w_radps": cmd[:, 2].tolist(), "mode": rows.mode,
+                "a_m": rows.a_m, "target_x_m": target[:, 0].tolist(), "target_y_m": target[:, 1].tolist(),
+                "safety": rows.safety if rows.safety is not None else [0] * n}
+        states = {"uav": uav, "seq": seq, "t_s": t_s, "x_m": [p.x_m for p in poses],
+                  "y_m": [p.y_m for p in poses], "psi_rad": [p.psi_rad for p in poses],
+                  "a_m": rows.a_m, "mode": rows.mode, "stale": [list(x) for x in stale],
+                  "wall_ns": [wall_ns] * n}
+        return cmds, states
+
+    def step_lockstep(self, *, wall_ns: int = 0, outputs: bool = True) -> list[Outputs] | None:
+        """Tick k of every member (all :meth:`ready`): their outputs in formation order
+        (``outputs``; else each member's :attr:`AgentNode.last` is made when read)."""
         poses = [nd.pose for nd in self.nodes]
         assert all(p is not None for p in poses)
         now = poses[0].t_s  # type: ignore[union-attr]
         self._fly()
         for nd in self.nodes:
             nd._feed(now, transport_s=nd.dt)
-        outs = self._step(poses, now, wall_ns)  # type: ignore[arg-type]
+        outs = self._step(poses, now, wall_ns, outputs)  # type: ignore[arg-type]
         for nd in self.nodes:
             nd.next_seq += 1
         self.handed = self._intra is not None and self._plain()

@@ -629,6 +629,41 @@ class GroupWire:
         if states and self._pub_states is not None:
             self._pub_states.put(codec.encode(StateBatch(states[0].seq, states[0].t_s, tuple(states))))
 
+    def publishes_step(self, core: GroupCore) -> bool:
+        """Lockstep on the batched wire, every member stepped at once, each state in its
+        followers of this process already (or none here listens to it), the states not on
+        their own keys yet: :meth:`publish_step` puts the tick for all of them."""
+        if not self.lockstep or self._pub is None or self._pub_states is None or self._states:
+            return False
+        return core.handed or not any(sh.local_followers for sh in self.shells.values())
+
+    def publish_step(self, core: GroupCore) -> None:
+        """What each member's :meth:`AgentShell._publish` and :meth:`put_cmd` put for a
+        step of the whole group (:meth:`publishes_step`), from the step's columns
+        (:meth:`GroupCore.step_columns`): the states another process listens to on their
+        own keys, the others in the ``states`` batch, then the ``cmds`` batch of every
+        member, in that order; the states stamped with one wall clock. The gathering is
+        left as if each command had come in (a repeated tick goes through :meth:`put_cmd`,
+        which batches only the commands put again)."""
+        wall = time.time_ns()
+        nodes = core.nodes
+        cmds, states = core.step_columns(wall)
+        outside = self._outside
+        mine = [r for r, nd in enumerate(nodes) if nd.uav not in outside] if outside else None
+        if outside:
+            for nd in nodes:
+                if nd.uav in outside:
+                    last = nd.last
+                    assert last is not None
+                    self.shells[nd.uav]._pub_state.put(codec.encode(last.state.stamped(wall)))
+        if mine is not None:
+            states = {name: [col[r] for r in mine] for name, col in states.items()}
+        if states["uav"]:
+            self._pub_states.put(codec.encode_columns("states", states["seq"][0], states["t_s"][0], states))
+        self._pub.put(codec.encode_columns("cmds", max(cmds["seq"]), max(cmds["t_s"]), cmds))
+        self._seq, self._have, self._dead = max(cmds["seq"]), set(self.group), set()
+        self._fresh.clear()
+
     def _first(self) -> AgentShell:
         return self.shells[self.group[0]] if self.group else next(iter(self.shells.values()))
 
@@ -640,6 +675,18 @@ class GroupWire:
             self._first()._reject(e)
             return
         first = self._first()
+        comp = first.composer
+        core = comp.core if comp is not None else None
+        if core is not None and not batch.neighbors and core.takes_poses(batch.seq, batch.poses):
+            # lockstep, one window for all: each pose taken as its member's on_message
+            # would, and the group checked once
+            arrived = first._arrived(rx_ns)
+            for pose in batch.poses:
+                sh = self.shells[pose.uav]
+                if sh.node is not None and sh.node.take_pose(pose):
+                    sh._pose_rx = arrived
+            comp.check_all()
+            return
         with deferred(first.composer):
             for nb in batch.neighbors:  # before the pose: a lockstep agent steps on its pose
                 self.shells[nb.uav].on_message("neighbors", nb, rx_ns, loop_ns)
@@ -763,11 +810,31 @@ class Composer:
         except DecodeError as e:
             shells[0]._reject(e)
             return
+        core = self.core
+        if core is not None and all(sh.node is not None for sh in shells) and core.takes_tick(msg):
+            # the plain next tick of the whole group: each member takes it as its own
+            # on_message would, and the group is checked once
+            for sh in shells:
+                nd = sh.node
+                assert nd is not None
+                nd.take_tick(msg)
+                for lid in nd.take_new_listens():
+                    sh._listen(nd, lid)
+            self.check_all()
+            return
         now = time.time_ns()
         with self.deferred():
             for sh in shells:
                 if sh.node is not None:
                     sh.on_message("tick", msg, 0, now)
+
+    def check_all(self) -> None:
+        """Every member got a message (a plain tick, or its pose of a batch): each one's
+        readiness checked, as :meth:`deferred` would after one message each."""
+        for sh in self.shells.values():
+            nd = sh.node
+            if nd is not None:
+                self._check(nd)
 
     @property
     def realtime_group(self) -> bool:
@@ -882,10 +949,16 @@ class Composer:
         if not all(sh.live for sh in self.shells.values()):  # a member left: the run ends
             return
         self._ready.clear()
+        node_shell = self.shells[node.uav]
         t0 = time.perf_counter()
-        outs = core.step_lockstep()
-        for nd, out in zip(core.nodes, outs, strict=True):
-            self.shells[nd.uav]._publish(out)
+        core.step_lockstep(outputs=False)
+        wire = node_shell.group
+        if wire is not None and wire.publishes_step(core):
+            wire.publish_step(core)
+        else:
+            for nd in core.nodes:
+                assert nd.last is not None
+                self.shells[nd.uav]._publish(nd.last)
         self._mark([self.shells[nd.uav] for nd in core.nodes], time.perf_counter() - t0)
 
 

@@ -448,6 +448,21 @@ def encode_poses(seq: int, t_s: float, cols: dict[str, list[Any]], neighbors: An
     return msgpack.packb(d, use_bin_type=True)
 
 
+_BATCH_ENTRY = {"cmds": CommandReport, "states": StateMsg}
+
+
+def encode_columns(kind: str, seq: int, t_s: float, cols: dict[str, list[Any]]) -> bytes:
+    """A ``cmds`` or ``states`` batch from its entries' columns (every field of the entry's
+    message, one value each per entry, as that field's encoder gives it: ``int``,
+    ``float``, a list of ints for ``stale``): the bytes :func:`encode` gives of the
+    :class:`CommandBatch` or :class:`StateBatch` of those messages, without a message
+    read per entry (a composed lockstep process's step, from its arrays)."""
+    order = _ENC_OF[_BATCH_ENTRY[kind]]
+    d = {"v": SCHEMA_VERSION, "kind": kind, "seq": int(seq), "t_s": float(t_s),
+         kind: {name: cols[name] for name, _ in order}}
+    return msgpack.packb(d, use_bin_type=True)
+
+
 def encode(msg: Message) -> bytes:
     """Pack a message (float64 for every float: exact round trip)."""
     return msgpack.packb(to_wire(msg), use_bin_type=True)
