@@ -671,7 +671,7 @@ class GroupCore:
         self.handed = False  # the newest step's states are in their followers' rows already
         self.handed_steps = 0
 
-    def _held_tick(self) -> TickMsg | None:
+    def held_tick(self) -> TickMsg | None:
         """Lockstep: the first member's newest tick if every member's newest is of its seq
         (the one window of them all), else None."""
         nodes = self.nodes
@@ -689,7 +689,7 @@ class GroupCore:
         last; its time its seq's): each member's
         :meth:`AgentNode.on_tick` would take it as :meth:`AgentNode.take_tick` does and
         answer it as new. Anything else goes through each member's own checks."""
-        t0 = self._held_tick()
+        t0 = self.held_tick()
         n0 = self.nodes[0]
         k = msg.seq
         if (t0 is None or k != t0.seq + 1 or msg.done or msg.lost or msg.rejoining
@@ -701,7 +701,7 @@ class GroupCore:
         """Lockstep: a pose batch every member's :meth:`AgentNode.on_pose` would admit as it
         is (one newest tick held by all, so one window; the batch's seq within it; every
         pose stamped with its seq's time)."""
-        t0 = self._held_tick()
+        t0 = self.held_tick()
         if t0 is None or not poses:
             return False
         n0 = self.nodes[0]

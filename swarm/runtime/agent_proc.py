@@ -830,7 +830,14 @@ class Composer:
 
     def check_all(self) -> None:
         """Every member got a message (a plain tick, or its pose of a batch): each one's
-        readiness checked, as :meth:`deferred` would after one message each."""
+        readiness checked, as :meth:`deferred` would after one message each; none, while
+        every member holds a tick before the one it steps next (the poses of a tick come
+        before the tick: no member can be ready then)."""
+        core = self.core
+        if core is not None:
+            held = core.held_tick()
+            if held is not None and all(held.seq < nd.next_seq for nd in core.nodes):
+                return
         for sh in self.shells.values():
             nd = sh.node
             if nd is not None:
