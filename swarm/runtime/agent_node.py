@@ -714,13 +714,17 @@ class GroupCore:
         """Lockstep: every member holds what its tick k needs (:meth:`AgentNode.lockstep_ready`)."""
         return all(nd.lockstep_ready() for nd in self.nodes)
 
-    def _fly(self) -> None:
-        links = self.nodes[0]._links_to_fly()  # from the tick lists: the same for every member
+    def _fly_and_feed(self, now: float, transport_s: float = 0.0) -> None:
+        """Before a step: the batch flies links(U(k - 1)) (from the tick lists: the same for
+        every member), and each member notes them and hands the batch its deliveries due
+        by ``now - transport_s`` (:meth:`AgentNode._fly`, :meth:`AgentNode._feed`)."""
+        links = self.nodes[0]._links_to_fly()
         if self._flown is None or links is not self._flown:
             self.batch.set_links(links)
             self._flown = links
         for nd in self.nodes:
             nd._flown = nd._links_to_fly()
+            nd._feed(now, transport_s)
 
     def _obstacles(self, poses: list[WorldPose]) -> tuple[ObstacleSet, np.ndarray | None]:
         """The union of the members' obstacles (by id, the world's order) and which member
@@ -751,7 +755,8 @@ class GroupCore:
 
     def _step(self, poses: list[WorldPose], now: float, wall_ns: int, outputs: bool = True) -> list[Outputs] | None:
         b = self.batch
-        P, psi = np.array([[p.x_m, p.y_m] for p in poses]), np.array([p.psi_rad for p in poses])
+        xyp = np.array([(p.x_m, p.y_m, p.psi_rad) for p in poses])
+        P, psi = xyp[:, :2], xyp[:, 2]
         b.on_pose(P, psi)
         b.on_obstacles(*self._obstacles(poses))
         if self.nodes[0].safety:
@@ -793,29 +798,24 @@ class GroupCore:
     def step_lockstep(self, *, wall_ns: int = 0, outputs: bool = True) -> list[Outputs] | None:
         """Tick k of every member (all :meth:`ready`): their outputs in formation order
         (``outputs``; else each member's :attr:`AgentNode.last` is made when read)."""
-        poses = [nd.pose for nd in self.nodes]
-        assert all(p is not None for p in poses)
-        now = poses[0].t_s  # type: ignore[union-attr]
-        self._fly()
-        for nd in self.nodes:
-            nd._feed(now, transport_s=nd.dt)
-        outs = self._step(poses, now, wall_ns, outputs)  # type: ignore[arg-type]
-        for nd in self.nodes:
+        nodes = self.nodes
+        poses: list[WorldPose] = [nd.pose for nd in nodes]  # type: ignore[misc]  # all ready
+        now = poses[0].t_s
+        n0 = nodes[0]
+        self._fly_and_feed(now, n0.dt)  # due by t_k - dt (AgentNode.step_lockstep)
+        outs = self._step(poses, now, wall_ns, outputs)
+        # plain: the group flew the formation's own links at this tick and flies them at
+        # the next (no UAV lost or rejoining in this tick's lists nor the previous one's):
+        # each member's own leaders are those it flies by and their states all pass its seam
+        plain = self._intra is not None and self._flown is n0._links.none
+        for nd in nodes:
             nd.next_seq += 1
-        self.handed = self._intra is not None and self._plain()
-        if self.handed:
-            self._hand_over(poses)  # type: ignore[arg-type]
+            if plain and (nd._lost or nd.prev_lost or nd.prev_rejoining or nd.tick.rejoining):  # type: ignore[union-attr]
+                plain = False
+        self.handed = plain
+        if plain:
+            self._hand_over(poses)
         return outs
-
-    def _plain(self) -> bool:
-        """The group flew the formation's own links at this tick and flies them at the next
-        (no UAV lost or rejoining in this tick's lists nor the previous one's): each
-        member's own leaders are those it flies by and their states all pass its seam."""
-        none = self.nodes[0]._links.none
-        if self._flown is not none:
-            return False
-        return all(not (nd._lost or nd.prev_lost or nd.prev_rejoining or nd.tick.rejoining)  # type: ignore[union-attr]
-                   for nd in self.nodes)
 
     def _hand_over(self, poses: list[WorldPose]) -> None:
         """Lockstep, :meth:`_plain`, no fault on these links: the states of seq k the members just
@@ -856,9 +856,7 @@ class GroupCore:
         if math.isfinite(now):
             for nd in self.nodes:
                 nd._clock_s = max(nd._clock_s, now)
-        self._fly()
-        for nd in self.nodes:
-            nd._feed(now)
+        self._fly_and_feed(now)
         return self._step(poses, now, wall_ns)  # type: ignore[arg-type]
 
 
