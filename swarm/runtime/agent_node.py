@@ -132,6 +132,11 @@ def batch_for(s: Scenario, f: Formation, indices: list[int], engine: Engine) -> 
                                    dt_s=period if realtime and abs(period - s.dt_s) > 1e-12 else None)
 
 
+# what a step's outputs for one UAV are made of (AgentNode._outputs): the step's rows, the
+# UAV's row, its pose, the wall clock stamped on its state, its stale leaders
+_OutputsSrc = tuple["StepRows", int, WorldPose, int, tuple[int, ...]]
+
+
 class AgentNode:
     """One UAV's runtime state around ``make_batch(scenario, formation, [index])``."""
 
@@ -186,9 +191,8 @@ class AgentNode:
         self.duplicates = 0  # states received twice (a world's repeat): dropped, not delivered again
         # the newest step's outputs and the one's before (:attr:`last`, :attr:`prev_state`):
         # what they are made of, and once made
-        Src = tuple[StepRows, int, WorldPose, int, tuple[int, ...]]
-        self._last_src: Src | None = None
-        self._prev_src: Src | None = None
+        self._last_src: _OutputsSrc | None = None
+        self._prev_src: _OutputsSrc | None = None
         self._last: Outputs | None = None
         self._prev: StateMsg | None = None
         self._clock_s = 0.0  # realtime: the simulated time of the newest control step, s
@@ -302,11 +306,14 @@ class AgentNode:
             a = max(a, int(self._clock_s / self.dt))
         return a
 
+    def admits(self, seq: int, t_s: float) -> bool:
+        """A message of tick ``seq`` at ``t_s`` may be used: at most ``window`` ticks ahead
+        of :attr:`anchor` and stamped with its tick's time (``seq * dt``)."""
+        return seq <= self.anchor + self.window and abs(t_s - seq * self.dt) <= 1e-9 * max(1.0, abs(t_s))
+
     def _admit(self, kind: str, seq: int, t_s: float) -> bool:
-        """True if a message of tick ``seq`` at ``t_s`` may be used: at most ``window``
-        ticks ahead of :attr:`anchor` and stamped with its tick's time (``seq * dt``);
-        else it is counted in :attr:`rejected` and dropped."""
-        if seq > self.anchor + self.window or abs(t_s - seq * self.dt) > 1e-9 * max(1.0, abs(t_s)):
+        """:meth:`admits`; a message it refuses is counted in :attr:`rejected` and dropped."""
+        if not self.admits(seq, t_s):
             self.rejected[kind] += 1
             return False
         return True
@@ -690,10 +697,9 @@ class GroupCore:
         :meth:`AgentNode.on_tick` would take it as :meth:`AgentNode.take_tick` does and
         answer it as new. Anything else goes through each member's own checks."""
         t0 = self.held_tick()
-        n0 = self.nodes[0]
         k = msg.seq
         if (t0 is None or k != t0.seq + 1 or msg.done or msg.lost or msg.rejoining
-                or abs(msg.t_s - k * n0.dt) > 1e-9 * max(1.0, abs(msg.t_s))):
+                or not self.nodes[0].admits(k, msg.t_s)):  # one anchor for all: held_tick
             return False
         return all(nd.next_seq == k for nd in self.nodes)
 
@@ -701,14 +707,10 @@ class GroupCore:
         """Lockstep: a pose batch every member's :meth:`AgentNode.on_pose` would admit as it
         is (one newest tick held by all, so one window; the batch's seq within it; every
         pose stamped with its seq's time)."""
-        t0 = self.held_tick()
-        if t0 is None or not poses:
+        if self.held_tick() is None or not poses:
             return False
-        n0 = self.nodes[0]
         t = poses[0].t_s
-        if seq > t0.seq + n0.window or abs(t - seq * n0.dt) > 1e-9 * max(1.0, abs(t)):
-            return False
-        return all(p.t_s == t for p in poses)
+        return self.nodes[0].admits(seq, t) and all(p.t_s == t for p in poses)  # one anchor for all
 
     def ready(self) -> bool:
         """Lockstep: every member holds what its tick k needs (:meth:`AgentNode.lockstep_ready`)."""

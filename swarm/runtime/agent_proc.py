@@ -649,19 +649,21 @@ class GroupWire:
         nodes = core.nodes
         cmds, states = core.step_columns(wall)
         outside = self._outside
-        mine = [r for r, nd in enumerate(nodes) if nd.uav not in outside] if outside else None
         if outside:
-            for nd in nodes:
-                if nd.uav in outside:
-                    last = nd.last
-                    assert last is not None
-                    self.shells[nd.uav]._pub_state.put(codec.encode(last.state.stamped(wall)))
-        if mine is not None:
+            mine = []
+            for r, nd in enumerate(nodes):
+                if nd.uav not in outside:
+                    mine.append(r)
+                    continue
+                last = nd.last
+                assert last is not None
+                self.shells[nd.uav]._pub_state.put(codec.encode(last.state.stamped(wall)))
             states = {name: [col[r] for r in mine] for name, col in states.items()}
         if states["uav"]:
             self._pub_states.put(codec.encode_columns("states", states["seq"][0], states["t_s"][0], states))
-        self._pub.put(codec.encode_columns("cmds", max(cmds["seq"]), max(cmds["t_s"]), cmds))
-        self._seq, self._have, self._dead = max(cmds["seq"]), set(self.group), set()
+        seq = max(cmds["seq"])
+        self._pub.put(codec.encode_columns("cmds", seq, max(cmds["t_s"]), cmds))
+        self._seq, self._have, self._dead = seq, set(self.group), set()
         self._fresh.clear()
 
     def _first(self) -> AgentShell:
