@@ -6,6 +6,7 @@ of a composed process losing all its UAVs (re-parenting takes over)."""
 
 from __future__ import annotations
 
+import re
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -131,6 +132,10 @@ def test_lockstep_301_uavs_in_7_processes_equals_the_inprocess_engine(tmp_path: 
     assert res.returncode == 0, res.stderr
     m = metrics(out)
     assert len(m["runtime"]["agents"]) == 301 and m["lost"] == [] and m["verdict"]["status"] == "ok"
+    # a process's agents share the world's config reply: asked once, not once per agent
+    asked = [int(re.search(r"config asked (\d+) times", p.read_text()).group(1))  # type: ignore[union-attr]
+             for p in (out / "logs").glob("agents-*.log")]
+    assert len(asked) == 6 and max(asked) < 10, asked  # six of 50 (and one of its own)
     assert_same_timeseries(ref, out / "timeseries.csv")
 
 

@@ -513,8 +513,7 @@ class AgentShell:
             if left <= 0:
                 raise RuntimeFailure(f"no valid config from the world on {self.keys.config}: "
                                      f"{last_err}")
-            replies = await asyncio.to_thread(get_replies, self.mesh.session, self.keys.config,
-                                              min(2.0, left))
+            replies = await self.configs.ask(self.mesh.session, self.keys.config, min(2.0, left))
             for p, replier in replies:
                 try:
                     cfg, s = self.configs.resolve(p)
@@ -529,14 +528,31 @@ class AgentShell:
 
 
 class ConfigMemo:
-    """The world's config replies a process has resolved, by their bytes. Its agents get
-    the same reply, which is decoded and validated once, and their nodes share the one
-    scenario (read only), as the in-process engine's UAVs do: at 1001 UAVs a reply costs
-    about 50 ms to resolve, which 251 agents of a process paid each before."""
+    """The world's config replies a process has asked for and resolved, by their bytes. Its
+    agents share a query in flight (:meth:`ask`) and get the same reply, which is decoded
+    and validated once, and their nodes share the one scenario (read only), as the
+    in-process engine's UAVs do: at 1001 UAVs a reply costs about 50 ms to resolve, which
+    251 agents of a process paid each before."""
 
     def __init__(self) -> None:
         self._held: dict[bytes, tuple[RunConfig, Scenario]] = {}
         self.resolved = 0  # replies decoded and resolved (the others were known)
+        self._asking: asyncio.Future[list[tuple[bytes, str]]] | None = None
+        self.asked = 0  # queries put to the world (the others shared one in flight)
+
+    async def ask(self, session: Any, key: str, timeout_s: float) -> list[tuple[bytes, str]]:
+        """The world's replies on ``key`` (``(payload, replier)``): an agent asking while
+        another of the process waits for its replies shares them (one query, not one per
+        agent: at 1001 UAVs a reply is 44 kB), else a query of its own."""
+        if self._asking is None:
+            self.asked += 1
+            self._asking = asyncio.ensure_future(asyncio.to_thread(get_replies, session, key, timeout_s))
+            self._asking.add_done_callback(self._asked)
+        return list(await asyncio.shield(self._asking))
+
+    def _asked(self, fut: asyncio.Future[list[tuple[bytes, str]]]) -> None:
+        if self._asking is fut:
+            self._asking = None
 
     def resolve(self, payload: bytes) -> tuple[RunConfig, Scenario]:
         """The config and its scenario (:func:`resolve_config`; DecodeError if not valid)."""
@@ -858,7 +874,9 @@ class Composer:
         if not node.lockstep and not self.realtime_group:
             return
         self.core = GroupCore([sh.node for sh in self.shells.values() if sh.node is not None])
-        log.info("%d agents step as one batch", len(self.shells))
+        configs = next(iter(self.shells.values())).configs
+        log.info("%d agents step as one batch (the world's config asked %d times, resolved %d)",
+                 len(self.shells), configs.asked, configs.resolved)
         if not node.lockstep:
             first = next(iter(self.shells.values()))
             self.task = first.loop.create_task(self._realtime_loop(1.0 / node.s.control.rate_hz))

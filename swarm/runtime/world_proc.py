@@ -89,6 +89,7 @@ class WorldShell:
                             if self.batched else {})
         self._rows: PoseRows | None = None  # the tick's poses, put in the batches with it
         self.node.pose_rows = self.batched
+        self._config: tuple[int, bytes] | None = None  # the config reply of a tick, encoded
         self._wake: asyncio.Future[None] | None = None
         self._bg: set[asyncio.Task[Any]] = set()
         self.error: BaseException | None = None
@@ -130,10 +131,13 @@ class WorldShell:
 
     def on_query(self, query: Any, _: None) -> None:
         try:
-            cfg = self.node.config_reply()
-            if self.batched:
-                cfg = dataclasses.replace(cfg, wire="batched", groups=self.groups)
-            query.reply(self.keys.config, codec.encode(cfg))
+            k = self.node.k  # the reply names the tick; the rest is the run's (encoded once)
+            if self._config is None or self._config[0] != k:
+                cfg = self.node.config_reply()
+                if self.batched:
+                    cfg = dataclasses.replace(cfg, wire="batched", groups=self.groups)
+                self._config = k, codec.encode(cfg)
+            query.reply(self.keys.config, self._config[1])
         finally:
             query.drop()
 
