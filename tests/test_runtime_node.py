@@ -338,3 +338,54 @@ def test_a_groups_plain_tick_and_pose_batch_are_taken_as_each_member_would() -> 
     fast[3].on_tick(TickMsg(k, k * 0.02))  # one member ahead: the members hold different ticks
     assert not fcore.takes_tick(TickMsg(k, k * 0.02))
     assert not fcore.takes_poses(k, tuple(poses))
+
+
+def test_a_groups_readiness_found_at_once_is_each_members_own() -> None:
+    """GroupCore.ready_members (the plain case: every member holds the same tick, nobody
+    lost or rejoining in it or the tick before) names exactly the members whose own
+    lockstep_ready is True, over random states of their poses, obstacle sets and
+    leaders' seqs (held, missing, a hole, a leader listened to late); it declines (None)
+    when a member holds another tick object or a loss is in play."""
+    import random
+
+    rng = random.Random(12)
+    nodes, core = _group()
+    ids = [nd.uav for nd in nodes]
+    for nd in nodes:
+        nd.on_obstacles(ObstaclesMsg(nd.uav, 0, 0.0, ()))
+    seen = {True: 0, False: 0}
+    for trial in range(400):
+        k = rng.randrange(1, 40)
+        tick = TickMsg(k, round(k * 0.02, 10), done=trial % 97 == 0)
+        for nd, p in zip(nodes, _poses(ids, k), strict=True):
+            nd.tick, nd._lost, nd.prev_lost, nd.prev_rejoining = tick, frozenset(), frozenset(), frozenset()
+            nd.next_seq = k if rng.random() < 0.9 else k + 1
+            r = rng.random()
+            nd.pose = None if r < 0.05 else WorldPose(p.uav, k - 1, p.t_s, p.x_m, p.y_m, p.psi_rad, 0) if r < 0.1 else p
+            if rng.random() < 0.05:
+                nd.pose = WorldPose(p.uav, k, p.t_s, p.x_m, p.y_m, p.psi_rad, 1)  # an obstacle set not held
+            nd._got, nd._late = {}, {}
+            for lid in nd.rx_seq:
+                nd.rx_seq[lid] = rng.choice([-1, k - 3, k - 2, k - 1, k - 1, k - 1, k])
+                r = rng.random()
+                if r < 0.15 and nd.rx_seq[lid] >= k - 1:
+                    nd._got[lid] = {k - 3, nd.rx_seq[lid]}  # seq k-1 or k-2 missing between ones held
+                elif r < 0.3:
+                    nd._got[lid] = {nd.rx_seq[lid]}
+                if nd.rx_seq[lid] < 0 and rng.random() < 0.5:
+                    nd._late[lid] = rng.choice([k - 2, k - 1, k])
+        assert core.held_tick() is tick
+        got = core.ready_members(tick)
+        want = [nd for nd in nodes if nd.lockstep_ready()]
+        assert got == want, trial
+        seen[len(want) == len(nodes)] += 1
+    assert seen[True] and seen[False]  # both outcomes were drawn
+    tick = TickMsg(3, 0.06)
+    for nd in nodes:
+        nd.tick = tick
+    nodes[2].tick = TickMsg(3, 0.06)  # the same seq, another object: each member asked
+    assert core.ready_members(tick) is None
+    nodes[2].tick = tick
+    assert core.ready_members(tick) is not None
+    nodes[4].prev_lost = frozenset({1})  # a loss in the tick before: leaders may differ
+    assert core.ready_members(tick) is None
