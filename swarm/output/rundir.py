@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import itertools
 import json
 import logging
+import math
 import os
 import secrets
 import shutil
@@ -176,6 +178,9 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+TIMESERIES_CHUNK = 65536  # rows formatted at a time (the text of 1001 UAVs x 1000 ticks is 200 MB)
+
+
 def write_timeseries(path: Path, r: RunResult) -> None:
     rec = r.recorder
     K, N = rec.n_ticks, rec.n
@@ -192,16 +197,54 @@ def write_timeseries(path: Path, r: RunResult) -> None:
     ints = {1, 5}
     with open(path, "w", newline="") as fh:
         fh.write(",".join(TIMESERIES_COLUMNS) + "\n")
-        rows = zip(*[c.tolist() for c in cols], strict=True)
-        for row in rows:
-            fh.write(",".join(str(int(v)) if j in ints else _fmt(v) for j, v in enumerate(row)))
+        for a in range(0, K * N, TIMESERIES_CHUNK):
+            texts = [_int_texts(c[a:a + TIMESERIES_CHUNK]) if j in ints else float_texts(c[a:a + TIMESERIES_CHUNK])
+                     for j, c in enumerate(cols)]
+            fh.write("\n".join(map(",".join, zip(*texts, strict=True))))
             fh.write("\n")
 
 
 def _fmt(v: float) -> str:
-    if v == float("inf"):
-        return "inf"
+    """A float of timeseries.csv: rounded to 12 decimals, shortest text (no -0.0)."""
     return repr(round(v, 12) + 0.0)
+
+
+def float_texts(a: np.ndarray) -> list[str]:
+    """:func:`_fmt` of each value of ``a``, the same text, without rounding each in Python.
+
+    For 1e-4 <= |v| < 8192, ``round(v, 12)`` is the double nearest to the correctly
+    rounded 12-decimal text of ``v`` that ``"%.12f"`` writes, and that text without its
+    trailing zeros is the double's shortest repr: it has at most 16 significant digits,
+    and no other decimal on the 1e-12 grid (nor a shorter one, which lies on it) rounds to
+    the same double, whose spacing there is below 1e-12 (2^-40 up to 8192). Zeros and
+    infinities are written as they are; every other value (tiny, huge, NaN) by :func:`_fmt`."""
+    vals = a.tolist()
+    if not vals:
+        return []
+    text = ("%.12f\n" * len(vals)) % tuple(vals)  # one call in C
+    out = text.split("\n")
+    out.pop()
+    out = list(map(str.rstrip, out, itertools.repeat("0")))  # its trailing zeros go
+    # one digit stays after the point: where the text is a whole number, |v - rint(v)| <= 5e-13
+    with np.errstate(invalid="ignore"):  # inf - inf: NaN, not near
+        near = np.abs(a - np.rint(a)) < 1e-11
+    for i in np.flatnonzero(near).tolist():
+        if out[i][-1] == ".":
+            out[i] += "0"
+    m = np.abs(a)
+    for i in np.flatnonzero(~((m >= 1e-4) & (m < 8192.0))).tolist():
+        v = vals[i]
+        if v == 0.0:
+            out[i] = "0.0"
+        elif math.isinf(v):
+            out[i] = "inf" if v > 0 else "-inf"
+        else:
+            out[i] = _fmt(v)
+    return out
+
+
+def _int_texts(a: np.ndarray) -> list[str]:
+    return list(map(str, map(int, a.tolist())))
 
 
 def metrics_document(r: RunResult) -> dict[str, Any]:
