@@ -12,16 +12,19 @@ from typing import Any
 
 import numpy as np
 
-from swarm import __version__, experiment
+from swarm import __version__
 from swarm.core.config import builtin_scenarios, load_scenario
 from swarm.core.enums import ENGINES, Engine
 from swarm.core.errors import ConfigError, Interrupted, SwarmError, clear_interrupted, raise_interrupted
 from swarm.core.formation import builtin_formations, check_formation, load_formation, virtual_leader_graph
 from swarm.core.geometry import check_bearing_graph
-from swarm.monitor import cli as monitor_cli
 from swarm.output.rundir import default_run_dir
-from swarm.run import run
 from swarm.runtime import commands as runtime_commands
+
+# what the launcher starts, one process each: parsed without the rest of the command line,
+# whose modules (the engines, the launcher, experiments, the monitor) such a process never
+# uses and would import at each start (about 0.13 s of 0.45 s)
+INTERNAL_COMMANDS = ("agent", "world", "router")
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -66,10 +69,17 @@ def _add_list(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.set_defaults(func=cmd_list)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(internal: bool = False) -> argparse.ArgumentParser:
+    """The command line; ``internal``: only :data:`INTERNAL_COMMANDS` and ``keys``."""
     ap = argparse.ArgumentParser(prog="swarm", description="bearing-based UAV formation flight")
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
+    if internal:
+        runtime_commands.add_subcommands(sub)
+        return ap
+    from swarm import experiment
+    from swarm.monitor import cli as monitor_cli
+
     _add_run(sub)
     _add_check(sub)
     _add_list(sub)
@@ -137,6 +147,8 @@ def print_summary(doc: dict[str, Any], out: Path) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from swarm.run import run
+
     engine = Engine(args.engine)
     s = load_scenario(args.scenario, args.overrides, seed=args.seed)
     if args.no_maintenance:
@@ -247,12 +259,15 @@ def check_lines(report: dict[str, Any]) -> list[str]:
 def cmd_list(args: argparse.Namespace) -> int:
     print("formations: " + ", ".join(builtin_formations()) + ", v:K (deep V, K layers)")
     print("scenarios:  " + ", ".join(builtin_scenarios()))
+    from swarm import experiment
+
     print("experiments: " + ", ".join(experiment.builtin_experiments()))
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    ap = build_parser(internal=bool(argv) and argv[0] in INTERNAL_COMMANDS)
     args = ap.parse_args(argv)
     # SIGTERM unwinds like Ctrl-C (staging directories are removed) and exits 143; the
     # multi-process launcher installs its own handler while it runs

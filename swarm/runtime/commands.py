@@ -24,10 +24,7 @@ from swarm.core.enums import Engine
 from swarm.core.errors import ConfigError
 from swarm.core.formation import load_formation, read_text
 from swarm.output.rundir import check_out_dir
-from swarm.runtime.agent_proc import AgentOptions, run_agents
 from swarm.runtime.lifecycle import setup_logging
-from swarm.runtime.router import DEFAULT_LISTEN, run_router
-from swarm.runtime.world_proc import WorldOptions, run_world
 from swarm.wire.codec import MAX_GROUP, WIRES
 from swarm.wire.keys import ALL_RUNS, group_ids, group_role, load_key, load_keyset, make_keys, parse_ids, roles
 from swarm.wire.transport import Keys, endpoints
@@ -111,6 +108,8 @@ def cmd_keys(args: argparse.Namespace) -> int:
 
 
 def cmd_router(args: argparse.Namespace) -> int:
+    from swarm.runtime.router import DEFAULT_LISTEN, run_router  # each process imports its own part
+
     setup_logging("router")
     listen = endpoints(args.listen or [DEFAULT_LISTEN])
     secure = None
@@ -150,6 +149,8 @@ def load_world_scenario(args: argparse.Namespace) -> tuple[Any, list[str]]:
 
 
 def cmd_world(args: argparse.Namespace) -> int:
+    from swarm.runtime.world_proc import WorldOptions, run_world
+
     setup_logging("world")
     s, argv = load_world_scenario(args)
     if args.out is not None:
@@ -197,6 +198,8 @@ def parse_groups(text: str, ids: Any) -> tuple[tuple[int, ...], ...]:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
+    from swarm.runtime.agent_proc import AgentOptions, run_agents
+
     ids = parse_ids(args.uav)
     setup_logging(f"agent-{ids[0]}" if len(ids) == 1 else group_role(ids))
     key = load_key(args.key, user=group_role(ids)) if args.key is not None else None
