@@ -761,16 +761,15 @@ class GroupCore:
 
     def _fly_and_feed(self, now: float, transport_s: float = 0.0) -> None:
         """Before a step: the batch flies links(U(k - 1)) (from the tick lists: the same for
-        every member; :attr:`_flown`, not the members' own, which only a node of its own
-        flies by), and each member with deliveries pending hands the batch those due by
-        ``now - transport_s`` (:meth:`AgentNode._fly`, :meth:`AgentNode._feed`)."""
+        every member), and each member notes them and hands the batch its deliveries due
+        by ``now - transport_s`` (:meth:`AgentNode._fly`, :meth:`AgentNode._feed`)."""
         links = self.nodes[0]._links_to_fly()
         if self._flown is None or links is not self._flown:
             self.batch.set_links(links)
             self._flown = links
         for nd in self.nodes:
-            if nd._pending:
-                nd._feed(now, transport_s)
+            nd._flown = nd._links_to_fly()
+            nd._feed(now, transport_s)
 
     def _obstacles(self, poses: list[WorldPose]) -> tuple[ObstacleSet, np.ndarray | None]:
         """The union of the members' obstacles (by id, the world's order) and which member
