@@ -19,9 +19,7 @@ where :class:`faults.layer.FaultLayer` sits) before the batch sees it.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
-import operator
 import os
 import random
 from collections import Counter
@@ -401,8 +399,7 @@ class AgentNode:
             self.prev_rejoining = frozenset(self.tick.rejoining)
         self.tick = msg
         self._lost = frozenset(msg.lost)
-        # (nobody lost or rejoining, and nobody before: U(k) is the formation's own, as announced)
-        if self.reparent and (msg.lost or msg.rejoining or self._announced is not self._links.none):
+        if self.reparent:
             self._announce()
 
     def on_leader_state(self, msg: StateMsg, payload: bytes | None, *, now: float) -> None:
@@ -659,10 +656,6 @@ class StepRows:
                    out.safety.tolist() if out.safety is not None else None)
 
 
-_TICK = operator.attrgetter("tick")
-_NEXT_SEQ = operator.attrgetter("next_seq")
-
-
 class GroupCore:
     """The agents of one composed process stepping as ONE batch (the in-process engine's
     arithmetic, elementwise per member: each UAV gets the command it would get in a batch
@@ -706,17 +699,10 @@ class GroupCore:
         t0 = nodes[0].tick
         if t0 is None or not nodes[0].lockstep:
             return None
-        if all(map(operator.is_, map(_TICK, nodes), itertools.repeat(t0))):  # the usual case, in C
-            return t0
         k = t0.seq
         if not all(nd.tick is t0 or (nd.tick is not None and nd.tick.seq == k) for nd in nodes):
             return None
         return t0
-
-    def next_seqs(self) -> tuple[int, int]:
-        """The lowest and the highest tick the members step next."""
-        seqs = list(map(_NEXT_SEQ, self.nodes))
-        return min(seqs), max(seqs)
 
     def takes_tick(self, msg: TickMsg) -> bool:
         """Lockstep: ``msg`` is the plain next tick for every member (the tick after the one
@@ -729,7 +715,7 @@ class GroupCore:
         if (t0 is None or k != t0.seq + 1 or msg.done or msg.lost or msg.rejoining
                 or not self.nodes[0].admits(k, msg.t_s)):  # one anchor for all: held_tick
             return False
-        return self.next_seqs() == (k, k)
+        return all(nd.next_seq == k for nd in self.nodes)
 
     def takes_poses(self, seq: int, poses: tuple[WorldPose, ...]) -> bool:
         """Lockstep: a pose batch every member's :meth:`AgentNode.on_pose` would admit as it

@@ -854,7 +854,7 @@ class Composer:
         core = self.core
         if core is not None:
             held = core.held_tick()
-            if held is not None and held.seq < core.next_seqs()[0]:
+            if held is not None and all(held.seq < nd.next_seq for nd in core.nodes):
                 return
             ready = core.ready_members(held) if held is not None else None
             if ready is not None:  # found for the group at once (the plain case)
