@@ -23,7 +23,6 @@ import math
 import os
 import random
 from collections import Counter
-from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -157,7 +156,7 @@ class AgentNode:
         self.row = 0  # this UAV's row in its batch (a group's shared batch: :class:`GroupCore`)
         self.shared = False
         self.dt = s.dt_s
-        own = self.own_leaders = tuple(sorted(set(f.leaders[self.index])))  # its formation leaders
+        own = tuple(sorted(set(f.leaders[self.index])))
         # re-parenting (docs/PROTOCOL.md, "Re-parenting"): the agent listens to the UAVs one
         # loss can make its leaders (and, after each re-parenting, to those one more loss
         # can: :meth:`take_new_listens`), and passes a state on (through its link) only
@@ -498,41 +497,30 @@ class AgentNode:
     def lockstep_ready(self) -> bool:
         """Tick k, its pose and obstacles, and seq k-1 of every live leader are held."""
         k = self.next_seq
-        t = self.tick
-        if t is None or t.done or t.seq != k or not self.holds_inputs(k):
+        t, p = self.tick, self.pose
+        if t is None or t.done or t.seq != k or p is None or p.seq != k:
             return False
-        return self.leaders_in(self.leaders, k, self.lost, self.prev_lost)
-
-    def holds_inputs(self, k: int) -> bool:
-        """Lockstep: the world's part of tick ``k`` is held: its pose, the obstacle set the
-        pose names and (safety filter on) its neighbours."""
-        p = self.pose
-        return (p is not None and p.seq == k and p.obstacles_seq in self._obstacles
-                and (not self.safety or k in self._neighbors))
-
-    def leaders_in(self, leaders: Iterable[int], k: int, lost: frozenset[int], prev: frozenset[int]) -> bool:
-        """Lockstep: the state of seq k-1 of each of ``leaders`` is held, or none is to come.
-
-        A state missing between ones received (a hole: the transport lost it, a router died
-        holding it) is waited for; the world, which then lacks this agent's command,
-        repeats the tick to every agent, whose leaders publish their two newest states
-        again (:attr:`prev_state`). A leader lost at tick k-1 (in ``lost``, or ``prev``, the
-        tick before's) published no state of seq k-1 (restarted since: none yet); one
-        listened to only since a re-parenting at this tick or the previous one (two losses
-        at once: its state of seq k-1 may have been routed before the subscription) is not
-        waited for until its first state arrives."""
-        seq = k - 1
-        rx, got_of, late = self.rx_seq, self._got, self._late
-        for lid in leaders:
-            r = rx[lid]
-            if r >= seq:
-                got = got_of.get(lid)
-                if not got or seq in got or min(got) >= seq:  # no hole
-                    continue
-            if lid in lost or lid in prev or (r < 0 and late.get(lid, -2) >= seq):
-                continue
+        if p.obstacles_seq not in self._obstacles:
             return False
-        return True
+        if self.safety and k not in self._neighbors:
+            return False
+        lost = self.lost
+        # a leader lost at tick k-1 published no state of seq k-1 (restarted since: none yet);
+        # one listened to only since a re-parenting at this tick or the previous one (two
+        # losses at once: its state of seq k-1 may have been routed before the
+        # subscription) is not waited for until its first state arrives
+        prev = self.prev_lost
+        return all((self.rx_seq[lid] >= k - 1 and not self._hole(lid, k - 1)) or lid in lost or lid in prev
+                   or (self.rx_seq[lid] < 0 and self._late.get(lid, -2) >= k - 1)
+                   for lid in self.leaders)
+
+    def _hole(self, lid: int, seq: int) -> bool:
+        """Lockstep: leader ``lid``'s state ``seq`` is missing between ones received (the
+        transport lost it: a router died holding it); the agent waits for it, and the world,
+        which then lacks this agent's command, repeats the tick to every agent, whose
+        leaders publish their two newest states again (:attr:`prev_state`)."""
+        got = self._got.get(lid)
+        return bool(got) and seq not in got and min(got) < seq
 
     def skip_to(self, seq: int) -> None:
         """A restarted process: its first step is tick ``seq`` or later."""
@@ -687,8 +675,6 @@ class GroupCore:
             intra = None  # a link with faults: each state through its seam
         self._intra = intra
         self._count = intra is not None and not all(isinstance(nd.link, PassThrough) for nd, _ in intra.pairs)
-        # each member's formation leaders: whom it flies by while nobody is lost or rejoining
-        self._own = [nd.own_leaders for nd in nodes]
         self.handed = False  # the newest step's states are in their followers' rows already
         self.handed_steps = 0
 
@@ -729,21 +715,6 @@ class GroupCore:
     def ready(self) -> bool:
         """Lockstep: every member holds what its tick k needs (:meth:`AgentNode.lockstep_ready`)."""
         return all(nd.lockstep_ready() for nd in self.nodes)
-
-    def ready_members(self, t0: TickMsg) -> list[AgentNode] | None:
-        """Lockstep: the members whose :meth:`AgentNode.lockstep_ready` is True, found for
-        the group at once when every member holds the tick ``t0`` itself and none is lost
-        or rejoining in it or was lost or rejoining in the tick before (each then flies by
-        its formation leaders, and no leader is lost); None otherwise (ask each member)."""
-        k = t0.seq
-        out: list[AgentNode] = []
-        none: frozenset[int] = frozenset()
-        for nd, own in zip(self.nodes, self._own, strict=True):
-            if nd.tick is not t0 or nd._lost or nd.prev_lost or nd.prev_rejoining:
-                return None
-            if nd.next_seq == k and nd.holds_inputs(k) and nd.leaders_in(own, k, none, none):
-                out.append(nd)
-        return [] if t0.done else out
 
     def _fly_and_feed(self, now: float, transport_s: float = 0.0) -> None:
         """Before a step: the batch flies links(U(k - 1)) (from the tick lists: the same for

@@ -856,11 +856,6 @@ class Composer:
             held = core.held_tick()
             if held is not None and all(held.seq < nd.next_seq for nd in core.nodes):
                 return
-            ready = core.ready_members(held) if held is not None else None
-            if ready is not None:  # found for the group at once (the plain case)
-                self._ready.update(nd.uav for nd in ready)
-                self._step_all()
-                return
         for sh in self.shells.values():
             nd = sh.node
             if nd is not None:
@@ -971,23 +966,20 @@ class Composer:
                 self._check(nd)
 
     def _check(self, node: AgentNode) -> None:
+        core = self.core
+        assert core is not None
         if node.uav in self._ready or not node.lockstep_ready():
             return
         self._ready.add(node.uav)
-        self._step_all()
-
-    def _step_all(self) -> None:
-        """Step the group once every member is ready (and still flies)."""
-        core = self.core
-        assert core is not None
         if len(self._ready) < len(core.nodes):
             return
         if not all(sh.live for sh in self.shells.values()):  # a member left: the run ends
             return
         self._ready.clear()
+        node_shell = self.shells[node.uav]
         t0 = time.perf_counter()
         core.step_lockstep(outputs=False)
-        wire = next(iter(self.shells.values())).group
+        wire = node_shell.group
         if wire is not None and wire.publishes_step(core):
             wire.publish_step(core)
         else:
