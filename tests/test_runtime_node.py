@@ -338,3 +338,33 @@ def test_a_groups_plain_tick_and_pose_batch_are_taken_as_each_member_would() -> 
     fast[3].on_tick(TickMsg(k, k * 0.02))  # one member ahead: the members hold different ticks
     assert not fcore.takes_tick(TickMsg(k, k * 0.02))
     assert not fcore.takes_poses(k, tuple(poses))
+
+
+def test_a_member_of_a_group_never_makes_a_batch_of_its_own(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A node's batch of one is made at first use (1 ms and about 0.1 MiB at 1001 UAVs):
+    a composed process's members fly their group's batch and never make their own."""
+    from swarm.runtime import agent_node
+
+    made: list[list[int]] = []
+    real = agent_node.batch_for
+    monkeypatch.setattr(agent_node, "batch_for", lambda s, f, idx, e: made.append(list(idx)) or real(s, f, idx, e))
+    s = load_scenario("hex-straight")
+    f = s.flight_formation
+    solo = AgentNode(s, f, 3, engine="lockstep")
+    assert made == []
+    assert solo.batch is solo.batch and solo.batch.members.tolist() == [f.index(3)]
+    assert made == [[f.index(3)]]
+    nodes, core = _group()
+    step_ready(nodes, core)
+    assert made[1:] == [list(range(f.n))]  # the group's, and no member's
+    assert all(nd.batch is core.batch for nd in nodes)
+
+
+def step_ready(nodes: list[AgentNode], core: GroupCore) -> None:
+    """Tick 0 of every member of ``core``, stepped as one batch."""
+    for nd, p in zip(nodes, _poses([nd.uav for nd in nodes], 0), strict=True):
+        nd.on_obstacles(ObstaclesMsg(nd.uav, 0, 0.0, ()))
+        nd.on_tick(TickMsg(0, 0.0))
+        nd.on_pose(p)
+    assert core.ready()
+    core.step_lockstep()

@@ -150,9 +150,9 @@ class AgentNode:
         self.s, self.f, self.uav, self.engine = s, f, uav, engine
         self.lockstep = engine is Engine.LOCKSTEP
         self.index = f.index(uav)
-        # realtime: the controller integrates over its own period, and tracks leader-state
-        # ages (for ``stale``) even without faults
-        self.batch = batch_for(s, f, [self.index], engine)
+        # its batch of one, made when first used (:attr:`batch`): the members of a composed
+        # process fly their group's (:class:`GroupCore`) and never need one
+        self._batch: AgentBatch | None = None
         self.row = 0  # this UAV's row in its batch (a group's shared batch: :class:`GroupCore`)
         self.shared = False
         self.dt = s.dt_s
@@ -215,6 +215,21 @@ class AgentNode:
         self.latency_us: list[float] = []  # to the event loop
         self.rx_latency_us: list[float] = []  # to the process (zenoh's callback), same samples
         self._lat_seen = 0
+
+    @property
+    def batch(self) -> AgentBatch:
+        """The batch this UAV flies in: its own of one (made at first use: 1 ms at 1001
+        UAVs, which a process of 251 members paid 251 times), or its group's."""
+        b = self._batch
+        if b is None:
+            # realtime: the controller integrates over its own period, and tracks
+            # leader-state ages (for ``stale``) even without faults
+            b = self._batch = batch_for(self.s, self.f, [self.index], self.engine)
+        return b
+
+    @batch.setter
+    def batch(self, b: AgentBatch) -> None:
+        self._batch = b
 
     # ------------------------------------------------------------ inputs
     @property

@@ -72,6 +72,7 @@ class AgentShell:
         self.composer: Composer | None = None
         self.peers: dict[int, AgentShell] = {}
         self.configs = ConfigMemo()  # the process's (:func:`_amain`)
+        self.watches: dict[str, Liveliness] = {}  # the process's, by key (:func:`_amain`)
         self.keys = Keys(opts.run)
         self.node: AgentNode | None = None
         self.mesh: Mesh | None = None
@@ -414,7 +415,7 @@ class AgentShell:
         mesh = shared.scope()
         self.mesh = mesh
         try:
-            mesh.watch_liveliness(keys.alive_world, self._on_world_alive)
+            self._watch(keys.alive_world, self._on_world_alive)
             try:
                 await asyncio.wait_for(self.world_up.wait(), opts.timeout_s)
             except TimeoutError:
@@ -457,7 +458,7 @@ class AgentShell:
                 self._listen(node, lid)
             if node.s.faults is not None:  # the fault layer: its counters, on request
                 mesh.queryable(keys.agent_faults(opts.uav), self._on_faults_query)
-            mesh.watch_liveliness(keys.alive_world_ids, self._on_world_id)
+            self._watch(keys.alive_world_ids, self._on_world_id)
             mesh.token(keys.alive_uav(opts.uav))  # readiness: everything above is declared
             log.info("uav %d up (run %s, %s, leaders %s)", opts.uav, opts.run, node.engine,
                      list(node.leaders) or "-")
@@ -493,7 +494,19 @@ class AgentShell:
             # its own subscriptions and token only (the world sees this UAV leave); the
             # session stays for the process's other agents
             self.node = None
+            for w in self.watches.values():
+                w.drop(self._on_world_alive, self._on_world_id)
             mesh.close()
+
+    def _watch(self, key: str, handler: Callable[[str, bool], None]) -> None:
+        """Liveliness of ``key`` with history, through the process's one subscriber (or one
+        of its own if the process has none)."""
+        w = self.watches.get(key)
+        if w is None:
+            assert self.mesh is not None
+            self.mesh.watch_liveliness(key, handler)
+        else:
+            w.add(handler)
 
     async def _watch_parent(self) -> None:
         while True:
@@ -525,6 +538,34 @@ class AgentShell:
                     self._reject(e)
                 except SwarmError as e:
                     raise RuntimeFailure(str(e)) from None
+
+
+class Liveliness:
+    """One liveliness subscriber (with history) of a process, fanned out to its agents:
+    each gets the tokens alive when it joins, then every change, as a subscriber of its own
+    would, without one more subscriber and history query at the router per agent (at 1001
+    UAVs in 4 processes, 502 per process took half a second of its start-up)."""
+
+    def __init__(self, mesh: Mesh, key: str) -> None:
+        self.alive: dict[str, None] = {}
+        self.handlers: list[Callable[[str, bool], None]] = []
+        mesh.watch_liveliness(key, self._on)
+
+    def _on(self, key: str, alive: bool) -> None:
+        if alive:
+            self.alive[key] = None
+        else:
+            self.alive.pop(key, None)
+        for h in list(self.handlers):
+            h(key, alive)
+
+    def add(self, handler: Callable[[str, bool], None]) -> None:
+        self.handlers.append(handler)
+        for key in list(self.alive):  # the history
+            handler(key, True)
+
+    def drop(self, *handlers: Callable[[str, bool], None]) -> None:
+        self.handlers = [h for h in self.handlers if h not in handlers]
 
 
 class ConfigMemo:
@@ -1045,9 +1086,11 @@ async def _amain(group: Sequence[AgentOptions]) -> int:
     composer = Composer(by_uav) if len(shells) > 1 else None
     handover = Handover(loop, composer)
     configs = ConfigMemo()
+    keys = Keys(o.run)
+    watches = {k: Liveliness(mesh, k) for k in (keys.alive_world, keys.alive_world_ids)}
     for sh in shells:
         sh.group, sh.composer, sh.peers, sh.handover = wire, composer, by_uav, handover
-        sh.configs = configs
+        sh.configs, sh.watches = configs, watches
 
     def on_error(e: BaseException) -> None:  # a handler raised (of which agent is not known)
         for sh in shells:
