@@ -835,7 +835,7 @@ class GroupCore:
         return outs
 
     def _hand_over(self, poses: list[WorldPose]) -> None:
-        """Lockstep, :meth:`_plain`, no fault on these links: the states of seq k the members just
+        """Lockstep, a plain step (:meth:`step_lockstep`), no fault on these links: the states of seq k the members just
         published go straight into the rows of their followers in this group (what
         :meth:`AgentNode.on_leader_state` and the next step's feed would write, cell for
         cell: :meth:`LeaderCache.on_cells`, the newest by seq), not one message each

@@ -72,7 +72,8 @@ class AgentShell:
         self.composer: Composer | None = None
         self.peers: dict[int, AgentShell] = {}
         self.configs = ConfigMemo()  # the process's (:func:`_amain`)
-        self.watches: dict[str, Liveliness] = {}  # the process's, by key (:func:`_amain`)
+        # the process's liveliness subscribers of the world's tokens, by key (:func:`_amain`)
+        self.watches: dict[str, Liveliness] = {}
         self.keys = Keys(opts.run)
         self.node: AgentNode | None = None
         self.mesh: Mesh | None = None
@@ -415,7 +416,7 @@ class AgentShell:
         mesh = shared.scope()
         self.mesh = mesh
         try:
-            self._watch(keys.alive_world, self._on_world_alive)
+            self.watches[keys.alive_world].add(self._on_world_alive)  # the process's one subscriber
             try:
                 await asyncio.wait_for(self.world_up.wait(), opts.timeout_s)
             except TimeoutError:
@@ -458,7 +459,7 @@ class AgentShell:
                 self._listen(node, lid)
             if node.s.faults is not None:  # the fault layer: its counters, on request
                 mesh.queryable(keys.agent_faults(opts.uav), self._on_faults_query)
-            self._watch(keys.alive_world_ids, self._on_world_id)
+            self.watches[keys.alive_world_ids].add(self._on_world_id)
             mesh.token(keys.alive_uav(opts.uav))  # readiness: everything above is declared
             log.info("uav %d up (run %s, %s, leaders %s)", opts.uav, opts.run, node.engine,
                      list(node.leaders) or "-")
@@ -494,19 +495,9 @@ class AgentShell:
             # its own subscriptions and token only (the world sees this UAV leave); the
             # session stays for the process's other agents
             self.node = None
-            for w in self.watches.values():
-                w.drop(self._on_world_alive, self._on_world_id)
+            self.watches[keys.alive_world].drop(self._on_world_alive)
+            self.watches[keys.alive_world_ids].drop(self._on_world_id)
             mesh.close()
-
-    def _watch(self, key: str, handler: Callable[[str, bool], None]) -> None:
-        """Liveliness of ``key`` with history, through the process's one subscriber (or one
-        of its own if the process has none)."""
-        w = self.watches.get(key)
-        if w is None:
-            assert self.mesh is not None
-            self.mesh.watch_liveliness(key, handler)
-        else:
-            w.add(handler)
 
     async def _watch_parent(self) -> None:
         while True:
@@ -564,8 +555,8 @@ class Liveliness:
         for key in list(self.alive):  # the history
             handler(key, True)
 
-    def drop(self, *handlers: Callable[[str, bool], None]) -> None:
-        self.handlers = [h for h in self.handlers if h not in handlers]
+    def drop(self, handler: Callable[[str, bool], None]) -> None:
+        self.handlers = [h for h in self.handlers if h != handler]
 
 
 class ConfigMemo:
