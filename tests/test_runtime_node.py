@@ -355,12 +355,12 @@ def test_a_member_of_a_group_never_makes_a_batch_of_its_own(monkeypatch: pytest.
     assert solo.batch is solo.batch and solo.batch.members.tolist() == [f.index(3)]
     assert made == [[f.index(3)]]
     nodes, core = _group()
-    step_ready(nodes, core)
+    _step_ready(nodes, core)
     assert made[1:] == [list(range(f.n))]  # the group's, and no member's
     assert all(nd.batch is core.batch for nd in nodes)
 
 
-def step_ready(nodes: list[AgentNode], core: GroupCore) -> None:
+def _step_ready(nodes: list[AgentNode], core: GroupCore) -> None:
     """Tick 0 of every member of ``core``, stepped as one batch."""
     for nd, p in zip(nodes, _poses([nd.uav for nd in nodes], 0), strict=True):
         nd.on_obstacles(ObstaclesMsg(nd.uav, 0, 0.0, ()))
