@@ -29,6 +29,7 @@ def _unavailable() -> str | None:
     return None
 
 
+@pytest.mark.solo  # it measures delays: alone, after the parallel suite (a loaded host gave UDP a 25 ms p99)
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_kernel_loss_tcp_delays_and_udp_loses(tmp_path: Path) -> None:
